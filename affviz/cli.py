@@ -1,4 +1,5 @@
-"""The ``affviz`` command: ``serve``, ``info``, ``eval``, ``predict``, ``models``, ``train``, ``build-demo``, ``bench``."""
+"""The ``affviz`` command: ``serve``, ``info``, ``eval``, ``predict``, ``models``, ``train``, ``build-demo``,
+``journal``, ``bench``."""
 from __future__ import annotations
 
 import argparse
@@ -28,6 +29,33 @@ def _cmd_info(args: argparse.Namespace) -> int:
         progress = lambda it: tqdm(it, desc="reading samples", unit="sample", file=sys.stderr)  # noqa: E731
     info = describe(ds, progress=progress)
     print(json.dumps(info, indent=2, default=str) if args.json else format_summary(info))
+    return 0
+
+
+def _cmd_journal(args: argparse.Namespace) -> int:
+    import time
+
+    from affviz.formats import open_dataset
+
+    ds = open_dataset(args.path, format=args.format)
+    if args.move_aside:
+        moved = ds.move_journal_aside()
+        print(f"affviz: moved the journal aside to {moved}" if moved else "affviz: there is no journal to move")
+        return 0
+    if args.drop_pending is not None:
+        dropped = ds.drop_pending(args.drop_pending or None)
+        print(f"affviz: set {len(dropped)} pending edit(s) aside: {', '.join(f'#{i}' for i in dropped) or 'none'} "
+              "(kept in the journal; `Dataset.revert(ID, to=\"after\")` brings one back)")
+        return 0
+    for p in ds.problems:
+        if p.file and "journal" in p.file:
+            print(f"affviz: {p}", file=sys.stderr)
+    edits = ds.history(args.sample)
+    print("edit\ttime\tstatus\tsample\taffordance\tauthor\ttool\tnote")
+    for e in edits:
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(e.time))
+        print(f"#{e.id}\t{when}\t{e.status}\t{e.sample_id}\t{e.affordance}\t{e.author or ''}\t{e.tool or ''}\t"
+              f"{e.note or ''}")
     return 0
 
 
@@ -132,7 +160,9 @@ def _cmd_build_demo(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from affviz.app.server import serve
 
-    return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model)
+    return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model,
+                 token=args.token, allow_add_model=args.allow_add_model or (),
+                 allow_model_code=args.allow_model_code)
 
 
 FORMAT_HELP = "laso, piad, piadv2, affordancenet or affviz (default: sniffed from the layout)"
@@ -165,6 +195,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", action="append", default=None, metavar="MODEL",
                    help=MODEL_HELP + "; default: default-text and default-image")
     s.add_argument("--read-only", action="store_true", help="refuse every edit")
+    s.add_argument("--token", default=None,
+                   help="the secret the page's address must carry (?token=...); default $AFFVIZ_TOKEN, else a "
+                        "random one when --host is not loopback, none on loopback")
+    s.add_argument("--allow-add-model", nargs="+", action="extend", type=Path, default=None, metavar="DIR",
+                   help="let visitors add checkpoints and prediction folders from these folders (Ask > Add a "
+                        "model; give PATH before this option); default: registered models only")
+    s.add_argument("--allow-model-code", action="store_true",
+                   help="let visitors add module:factory models (runs any importable code: trusted visitors only)")
     _add_text_encoder(s)
     s.set_defaults(func=_cmd_serve)
 
@@ -225,6 +263,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, required=True)
     d.add_argument("--no-images", action="store_true", help="skip rendering the interaction images (fast)")
     d.set_defaults(func=_cmd_build_demo)
+
+    j = sub.add_parser("journal", help="a dataset's edit journal: every edit, with its status; set pending edits "
+                                       "aside or move a damaged journal aside")
+    j.add_argument("path", type=Path)
+    j.add_argument("--sample", default=None, help="only this sample's edits")
+    j.add_argument("--drop-pending", nargs="*", type=int, default=None, metavar="ID",
+                   help="set pending edits (all, or these ids) aside: never written, kept in the journal")
+    j.add_argument("--move-aside", action="store_true",
+                   help="rename a damaged journal.sqlite to journal.damaged-<time>.sqlite; saves start a new one")
+    j.add_argument("--format", default=None, help=FORMAT_HELP)
+    j.set_defaults(func=_cmd_journal)
 
     b = sub.add_parser("bench", help="run benchmarks (by hand; they never fail)")
     b.add_argument("names", nargs="*", help="benchmarks to run (default: all)")

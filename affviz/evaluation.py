@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from affviz.core.arrays import unit_range_problem
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import aggregate, sample_metrics
 from affviz.core.sample import InteractionImage, Task
@@ -54,14 +55,11 @@ class Evaluation:
 
 
 def load_image(image: InteractionImage) -> np.ndarray:
-    """The image as (H, W, 3) uint8 RGB; an AffvizError naming the file if it is not a readable image."""
-    from PIL import Image, UnidentifiedImageError
+    """The image as (H, W, 3) uint8 RGB; a FormatError naming the file if it is not a readable image, is truncated,
+    or has more pixels than ``affviz.core.images.MAX_PIXELS`` (refused before decoding)."""
+    from affviz.core.images import read_image
 
-    try:
-        with Image.open(image.path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (OSError, UnidentifiedImageError) as exc:
-        raise AffvizError(f"not a readable image ({exc})", file=image.path) from None
+    return read_image(image.path)
 
 
 def query_of(task: Task, inputs: frozenset[str]) -> dict:
@@ -100,7 +98,8 @@ def run_tasks(ds: Dataset, model, tasks: Sequence[Task], *, seeds: Sequence[int]
             sample = ds.sample(task.sample_id)
             points = sample.points if points_of is None else points_of(task, sample.points)
             query = query_of(task, model.inputs)
-            pred = np.mean([_checked(model, model.predict(points, seed=s, **query), len(points), task)
+            pred = np.mean([checked_scores(model.name, model.predict(points, seed=s, **query), len(points),
+                                           entry=task.id)
                             for s in seeds], axis=0).astype(np.float32)
         except AffvizError as exc:
             yield task, None, None, str(exc)
@@ -186,12 +185,26 @@ def save_predictions(ds: Dataset, model, out: Path, *, spec: str | None = None, 
     return manifest
 
 
-def _checked(model, out, n: int, task: Task) -> np.ndarray:
-    out = np.asarray(out, dtype=np.float32).reshape(-1)
-    if out.shape[0] != n or not np.isfinite(out).all():
-        raise AffvizError(f"{model.name} returned {out.shape[0]} scores (NaN or wrong length) for {n} points",
-                          entry=task.id)
-    return out
+def checked_scores(name: str, out, n: int, *, entry: object = None) -> np.ndarray:
+    """A model's output as float32 (n,), or an AffvizError naming the model and ``entry`` (the task): not real numbers (complex, objects),
+    the wrong length, NaN / inf, or scores outside [0, 1] (which no metric of the field is defined on)."""
+    try:
+        arr = np.asarray(out)
+    except Exception as exc:  # noqa: BLE001 — whatever a model returned
+        raise AffvizError(f"{name} returned {type(out).__name__}, not an array of scores ({exc})",
+                          entry=entry) from None
+    if arr.dtype.kind not in "fiub":
+        raise AffvizError(f"{name} returned {arr.dtype} values, not real scores in [0, 1]", entry=entry,
+                          fix="return one float score in [0, 1] per point")
+    arr = arr.reshape(-1)
+    if arr.shape[0] != n:
+        raise AffvizError(f"{name} returned {arr.shape[0]} scores (wrong length) for {n} points",
+                          entry=entry)
+    why = unit_range_problem(arr)
+    if why:
+        raise AffvizError(f"{name} returned scores that are not in [0, 1] for {n} points: {why}",
+                          entry=entry, fix="return one score in [0, 1] per point (e.g. a sigmoid)")
+    return arr.astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------- tables

@@ -263,17 +263,18 @@ def test_failed_save_is_completed_by_the_retry(ds_root, monkeypatch):
     ds.save_labels("bag_1", "carry", soft(2), write=False)
     real, calls = native.NativeBackend._write_npz, []
 
-    def second_fails(src, updates):
+    def bag_fails(src, updates):
         calls.append(src)
-        if len(calls) == 2:
+        if "carry" in updates:
             def write(f):
                 raise OSError(28, "No space left on device")
             return write
         return real(src, updates)
 
-    monkeypatch.setattr(native.NativeBackend, "_write_npz", staticmethod(second_fails))
+    monkeypatch.setattr(native.NativeBackend, "_write_npz", staticmethod(bag_fails))
     with pytest.raises(affviz.WriteError):
-        ds.flush()  # chair_1's new files are written, bag_1's labels fail, the manifest is not written
+        ds.flush()  # chair_1's new files are written, bag_1's labels fail (and do not hold chair_1 back)
+    assert ds.unsaved == [("bag_1", "carry")]
     monkeypatch.undo()
     ds.flush()
     ds.close()

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from affviz.app.text import clean_name, md_code, md_escape
 from affviz.core.editing import (
     BRUSH_MODES, FALLOFFS, Camera, EditSession, PointIndex, apply_to_selection, binarize, box_select, brush,
     fill_region, grow, pick_ray, ray_to_frame, shrink, smooth,
@@ -57,6 +58,12 @@ def default_author() -> str:
         return os.environ.get("AFFVIZ_AUTHOR") or getpass.getuser()
     except Exception:  # noqa: BLE001 — no user name (containers): the field stays empty
         return ""
+
+
+def _is_loopback(address: str) -> bool:
+    from affviz.app.access import is_loopback
+
+    return is_loopback(address)
 
 
 def _plural(n: int, word: str) -> str:
@@ -132,17 +139,25 @@ class EditController:
         (the displayed points). Raises ReadOnlyError when the dataset cannot store this channel."""
         aff = self.ds.resolve_affordance(affordance)
         self.ds.check_writable(sample.id, aff)
-        labels = sample.labels.get(aff)
-        values = np.zeros(sample.num_points, np.float32) if labels is None else np.asarray(labels, np.float32)
+        version, values = self._saved(sample.id, aff)
         index = PointIndex(points)
         with self.lock:
             self.sample_id, self.affordance = sample.id, aff
             self.session = EditSession(values)
             self.index = index
-            self.base_version = self.ds.label_version(sample.id, aff)
+            self.base_version = version
             self.selection = None
             self._tools, self._stroke = [], None
             self._saved_depth, self._off_path = 0, 0
+
+    def _saved(self, sample_id: str, aff: str) -> tuple[int, np.ndarray]:
+        """(version, values) of a channel as saved — by any tab or process, not as some tab last drew it. The version
+        is read first: a save landing in between makes ours conflict; it can never be silently overwritten."""
+        version = self.ds.label_version(sample_id, aff)
+        sample = self.ds.sample(sample_id)
+        labels = sample.labels.get(aff)
+        values = np.zeros(sample.num_points, np.float32) if labels is None else np.asarray(labels, np.float32)
+        return version, values
 
     def close(self) -> None:
         """Stop editing (unsaved values stay in the drafts table: they are offered back the next time)."""
@@ -352,10 +367,8 @@ class EditController:
         with self.lock:
             if self.session is None:
                 return
-            labels = sample.labels.get(self.affordance)
-            values = np.zeros(sample.num_points, np.float32) if labels is None else np.asarray(labels, np.float32)
+            self.base_version, values = self._saved(self.sample_id, self.affordance)
             self.session = EditSession(values)
-            self.base_version = self.ds.label_version(self.sample_id, self.affordance)
             self._tools, self._stroke = [], None
             self._saved_depth, self._off_path = 0, 0
             self.ds.discard_draft(self.key, self.sample_id, self.affordance)
@@ -460,7 +473,10 @@ class EditPanel:
         self.app = session.app
         self.ds = session.ds
         self.client = session.client
-        self.ctl = EditController(self.ds, author=default_author())
+        self.peer = self.app.peer_of(self.client.client_id) if hasattr(self.app, "peer_of") else "unknown address"
+        # The server's login name is a fair default only for tabs on this machine.
+        self._typed_author = default_author() if _is_loopback(self.peer) else ""
+        self.ctl = EditController(self.ds, author=self.attributed(self._typed_author))
         self.enabled = False
         self._fill_armed = False
         self._hit = None
@@ -480,6 +496,14 @@ class EditPanel:
         self._autosaver.start()
 
     # --- errors and messages -------------------------------------------------------------------------------
+    def attributed(self, typed: str) -> str:
+        """The author recorded for what this tab writes: the typed name (one line, no parentheses) and, always,
+        the connection it came from — ``"ana (via 127.0.0.1, tab 3)"`` — so a name typed in the Author field
+        cannot pass for someone else's edits. ``tab`` is viser's client number, counted from 0 per server run."""
+        via = f"via {self.peer}, tab {self.client.client_id}"
+        name = clean_name(typed)
+        return f"{name} ({via})" if name else f"({via})"
+
     def _failed(self, exc: BaseException) -> None:
         if isinstance(exc, AffvizError):
             self.s.notify("Cannot do that", str(exc), error=True)
@@ -514,7 +538,8 @@ class EditPanel:
         self.toggle.on_update(lambda _: self._on_toggle())
         with self.tools:
             gui.add_markdown("Click: dab · ctrl/cmd-drag: stroke · shift-drag: box select")
-            self.author = gui.add_text("Author", self.ctl.author)
+            self.author = gui.add_text("Author", self._typed_author,
+                                       hint="recorded with this tab's address: 'NAME (via ADDRESS, tab N)'")
             with gui.add_folder("Brush"):
                 self.mode = gui.add_dropdown("Brush mode", BRUSH_MODES, initial_value="set")
                 self.radius = gui.add_slider("Radius (× object size)", 0.01, 0.5, 0.01, 0.08)
@@ -545,7 +570,7 @@ class EditPanel:
             with gui.add_folder("History"):
                 self.history = gui.add_dropdown("Journaled edit", ("(no edits)",))
                 self.revert_btn = gui.add_button("Revert to this")
-        self.author.on_update(lambda _: setattr(self.ctl, "author", self.author.value.strip()))
+        self.author.on_update(lambda _: setattr(self.ctl, "author", self.attributed(self.author.value)))
         self.sel_ops.on_click(lambda ev: self._do(lambda: self._selection_op(ev.target.value))())
         self.sel_grow.on_click(lambda ev: self._do(lambda: self._selection_change(ev.target.value))())
         self.smooth_btn.on_click(self._do(lambda: self.ctl.smooth()))
@@ -606,8 +631,8 @@ class EditPanel:
 
         self._open_modal(
             "Unsaved edits",
-            f"**{_plural(n, 'unsaved change')}** to the **{aff}** labels of `{sid}`. Save them before you stop "
-            "editing?",
+            f"**{_plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
+            "before you stop editing?",
             [("Save", lambda: self.save(then=self.disable)), ("Discard", discard), ("Keep editing", None)])
 
     def enable(self) -> bool:
@@ -978,8 +1003,9 @@ class EditPanel:
 
         self._open_modal(
             "Saved by someone else",
-            f"The **{aff}** labels of `{sid}` were saved{f' by **{by}**' if by else ''} (version {latest}) after you "
-            f"began editing (version {self.ctl.base_version}). Nothing was written.\n\n**Reload** shows their "
+            f"The **{md_escape(aff)}** labels of {md_code(sid)} were saved{f' by **{md_escape(by)}**' if by else ''} "
+            f"(version {latest}) after you began editing (version {self.ctl.base_version}). Nothing was written.\n\n"
+            "**Reload** shows their "
             "version and drops your unsaved edits; **Overwrite** saves yours over it.",
             [("Reload", reload), ("Overwrite", lambda: self.save(overwrite=True, then=then)), ("Cancel", None)])
 
@@ -1070,7 +1096,8 @@ class EditPanel:
 
         self.serial.submit(lambda: self._open_modal(
             "Unsaved edits",
-            f"**{_plural(n, 'unsaved change')}** to the **{aff}** labels of `{sid}`. Save them before leaving?",
+            f"**{_plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
+            "before leaving?",
             [("Save", lambda: self.save(then=go)), ("Discard", discard), ("Stay", stay)]))
         return True
 
@@ -1129,8 +1156,9 @@ class EditPanel:
 
         self._open_modal(
             f"Recover {_plural(n, 'unsaved edit')}?",
-            f"The **{draft.affordance}** labels of `{draft.sample_id}` have {_plural(n, 'unsaved edit')}"
-            f"{f' by **{draft.author}**' if draft.author else ''} from {when} (last tool: {draft.tool or '?'}) that "
+            f"The **{md_escape(draft.affordance)}** labels of {md_code(draft.sample_id)} have "
+            f"{_plural(n, 'unsaved edit')}{f' by **{md_escape(draft.author)}**' if draft.author else ''} from {when} "
+            f"(last tool: {md_escape(draft.tool or '?')}) that "
             "were never saved — the server stopped, or their tab was closed.",
             [("Recover", recover), ("Discard them", discard), ("Not now", None)])
 
@@ -1165,7 +1193,7 @@ class EditPanel:
                                    (f"Unsaved drafts in this dataset: {', '.join(drafts)}" if drafts else ""))
             return
         n = ctl.unsaved
-        parts = [f"Editing **{ctl.affordance}** of `{ctl.sample_id}` · "
+        parts = [f"Editing **{md_escape(ctl.affordance)}** of {md_code(ctl.sample_id)} · "
                  + (f"**{_plural(n, 'unsaved change')}**" if n else "all saved")
                  + f" · version {ctl.base_version}"]
         if self._fill_armed:
@@ -1181,7 +1209,8 @@ class EditPanel:
     def _other_drafts(self) -> list[str]:
         live = self._live_keys()
         try:
-            return [f"`{d.sample_id}` · {d.affordance}" for d in self.ds.drafts() if d.session not in live][:5]
+            return [f"{md_code(d.sample_id)} · {md_escape(d.affordance)}" for d in self.ds.drafts()
+                    if d.session not in live][:5]
         except AffvizError:
             return []
 

@@ -1,14 +1,20 @@
 """The viser app: one server, a shared dataset and models, and one ``Session`` per browser tab."""
 from __future__ import annotations
 
+import os
+import re
+import socket
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import viser
 
+from affviz.app import access
 from affviz.app.session import Session
+from affviz.app.text import scrub_paths
 from affviz.app.tables import DatasetTables
 from affviz.core.errors import AffvizError
 from affviz.core.sample import InteractionImage, Sample, Task
@@ -60,17 +66,101 @@ class ModelSlot:
                 raise
             except Exception as exc:  # noqa: BLE001
                 raise AffvizError(f"model {self.name!r} failed: {type(exc).__name__}: {exc}") from exc
-        out = np.asarray(out, dtype=np.float32).reshape(-1)
-        if out.shape[0] != points.shape[0] or not np.isfinite(out).all():
-            raise AffvizError(f"model {self.name!r} returned {out.shape[0]} scores (NaN or wrong length) for "
-                              f"{points.shape[0]} points")
-        return np.clip(out, 0.0, 1.0)
+        from affviz.evaluation import checked_scores
+
+        return checked_scores(self.name, out, points.shape[0])   # as eval: never clipped silently
+
+
+_CODE_SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")   # package.module:factory
+
+
+class PageModels:
+    """What a visitor may load with *Ask → Add a model* — decided by the operator (README, "Security").
+
+    - a registered model by name (built in, a plugin, an entry point: code the operator installed): always;
+    - ``NAME=CHECKPOINT`` and prediction folders: only inside ``folders`` (``affviz serve --allow-add-model DIR``);
+      a relative path is looked up in each folder in turn; symlinks are followed before the check;
+    - ``module:factory`` (imports and runs any code): only with ``code`` (``--allow-model-code``).
+
+    A refused path is refused with the same message whether or not it exists: nothing outside the folders is looked
+    at. Inside them, a missing file is said to be missing.
+    """
+
+    def __init__(self, folders=(), *, code: bool = False):
+        self.folders: list[tuple[Path, str]] = []
+        for f in folders:
+            root = Path(os.path.realpath(Path(f).expanduser()))
+            self.folders.append((root, root.name or str(root)))
+        self.code = bool(code)
+
+    @property
+    def paths(self) -> bool:
+        return bool(self.folders)
+
+    def known(self) -> dict[str, str]:
+        """{allowed folder: its name} for :func:`~affviz.app.text.scrub_paths`."""
+        return {str(root): name for root, name in self.folders}
+
+    def describe(self) -> str:
+        return ", ".join(name for _, name in self.folders)
+
+    def resolve(self, spec: str) -> str:
+        """The spec to open for what a visitor typed, or AffvizError saying what this server allows."""
+        from affviz.models.registry import list_models
+
+        spec = spec.strip()
+        names = set(list_models())
+        if spec in names:
+            return spec
+        name, sep, rest = spec.partition("=")
+        if sep and name in names:
+            return f"{name}={self._path(rest, 'checkpoint')}"
+        if sep and _CODE_SPEC.match(name):
+            self._code()
+            return f"{name}={self._path(rest, 'checkpoint')}"
+        if _CODE_SPEC.match(spec):
+            self._code()
+            return spec
+        return self._path(spec, "prediction folder")
+
+    def _code(self) -> None:
+        if not self.code:
+            raise AffvizError("loading Python code (module:factory) from the page is off on this server",
+                              fix="choose a registered model; the operator can allow code with "
+                                  "`affviz serve --allow-model-code`")
+
+    def _path(self, text: str, what: str) -> str:
+        if not self.folders:
+            raise AffvizError(f"loading a {what} typed in the page is off on this server",
+                              fix="choose a registered model; the operator can allow folders with "
+                                  "`affviz serve --allow-add-model DIR`")
+        text = text.strip()
+        if not text or "\x00" in text:
+            raise AffvizError(f"give the {what}'s path inside {self.describe()}")
+        p = Path(text)
+        candidates = [p] if p.is_absolute() else [root / p for root, _ in self.folders]
+        missing = None
+        for c in candidates:
+            real = Path(os.path.realpath(c))
+            for root, name in self.folders:
+                if real == root or root in real.parents:
+                    if real.exists():
+                        return str(real)
+                    missing = missing or f"{name}/{real.relative_to(root)}"
+        if missing is not None:
+            raise AffvizError(f"{missing} was not found", fix=f"give a {what} inside {self.describe()}")
+        raise AffvizError(f"that {what} is not inside a folder this server allows models from "
+                          f"({self.describe()})", fix=f"give a path inside {self.describe()}")
 
 
 class App:
-    def __init__(self, dataset: Dataset, models: list[str], *, read_only: bool = False):
+    def __init__(self, dataset: Dataset, models: list[str], *, read_only: bool = False,
+                 page_models: PageModels | None = None):
         self.dataset = dataset
         self.read_only = read_only
+        self.page_models = page_models or PageModels()
+        self.server: viser.ViserServer | None = None   # set by start_server (for who-is-connected look-ups)
+        self.token: str | None = None
         self.up = UP.get(dataset.format, "+z")
         if dataset.format == "affviz" and len(dataset):
             up = str(dataset[0].meta.get("up", "+z")).strip().lower()
@@ -127,20 +217,33 @@ class App:
                 return t
         return tasks[0] if tasks else None
 
+    def public(self, text: object) -> str:
+        """A message for the page: the dataset's and the allowed folders' paths by name, no other server path."""
+        known = {str(Path(os.path.realpath(self.dataset.root))): self.dataset.root.name,
+                 str(self.dataset.root): self.dataset.root.name, **self.page_models.known()}
+        return scrub_paths(text, known)
+
+    def peer_of(self, client_id: int) -> str:
+        """The address a tab connected from (for the journal's author)."""
+        return access.peer_of(self.server, client_id) if self.server is not None else "unknown address"
+
     def add_model(self, spec: str, *, on_done) -> None:
-        """Load one more model for every tab, in the background; ``on_done(slot_or_None, error_or_None)``."""
+        """Load one more model for every tab, in the background, if the operator allows it (:class:`PageModels`);
+        ``on_done(slot_or_None, error_or_None)``. Errors for the page go through :meth:`public`."""
         spec = spec.strip()
         if not spec:
             raise AffvizError("give a model name, NAME=CHECKPOINT, module:factory or a prediction folder")
+        spec = self.page_models.resolve(spec)
         if spec in self._adding or any(s.spec == spec for s in self.models.values()):
-            raise AffvizError(f"{spec!r} is already loaded or loading")
+            raise AffvizError("that model is already loaded or loading")
         self._adding.add(spec)
 
         def load() -> None:
             try:
                 slot = ModelSlot(spec)
                 if slot.error is not None:
-                    on_done(None, slot.error)
+                    print(f"affviz: a tab could not add model {spec!r}: {slot.error}", file=sys.stderr)
+                    on_done(None, AffvizError(self.public(slot.error)))
                     return
                 self._keep(slot)
                 for session in list(self.sessions.values()):
@@ -150,6 +253,32 @@ class App:
                 self._adding.discard(spec)
 
         threading.Thread(target=load, name="affviz-add-model", daemon=True).start()
+
+    def follow_journal(self, *, every: float = 1.0) -> None:
+        """Show saves made by other processes sharing the dataset (another ``affviz serve``, a script): a daemon
+        thread polls the journal (one indexed query a second) and tells the tabs showing a changed channel, as a save
+        in this process does. Their saves then conflict with edits begun before, instead of overwriting them."""
+        def run() -> None:
+            seen = self.dataset.journal_version()
+            while True:
+                time.sleep(every)
+                try:
+                    now = self.dataset.journal_version()
+                    if now == seen:
+                        continue
+                    edits = self.dataset.edits_since(seen, others_only=True)
+                    seen = now
+                    changed = {(e.sample_id, e.affordance): e for e in edits}
+                    for (sid, aff), e in changed.items():
+                        what = f"{e.author or 'someone'} saved version {e.id} from another process"
+                        for session in list(self.sessions.values()):
+                            editor = getattr(session, "editor", None)
+                            if editor is not None:
+                                editor.on_saved_elsewhere(sid, aff, what)
+                except Exception as exc:  # noqa: BLE001 — the server keeps serving
+                    print(f"affviz: warning: cannot follow the edit journal: {exc}", file=sys.stderr)
+
+        threading.Thread(target=run, name="affviz-journal", daemon=True).start()
 
     def filter_ids(self, *, split: str, cls: str, affordance: str | None) -> list[str]:
         ds = self.dataset
@@ -170,15 +299,25 @@ class App:
         return sorted(imgs, key=lambda im: (im.affordance != affordance, not other(im)))
 
 
-def start_server(app: App, *, host: str = "127.0.0.1",
-                 port: int = 8080) -> tuple[viser.ViserServer, dict[int, Session]]:
-    """A running viser server for ``app``: one ``Session`` per connected tab (the dict, by client id, is live)."""
-    server = viser.ViserServer(host=host, port=port, label="affviz", verbose=False)
+def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
+                 token: str | None = None) -> tuple[viser.ViserServer, dict[int, Session]]:
+    """A running viser server for ``app``: one ``Session`` per connected tab (the dict, by client id, is live).
+
+    Every request passes :mod:`affviz.app.access` first (Origin / Host checks; the token). ``token``: the secret
+    the page and websocket must carry; None makes one when ``host`` is not loopback (``app.token`` has it).
+    """
+    if token is None and not access.is_loopback(host):
+        token = access.make_token()
+    app.token = token
+    server = access.start_guarded(access.AccessGuard(host, token), host=host, port=port, label="affviz",
+                                  verbose=False)
+    app.server = server
     server.gui.configure_theme(show_share_button=False, control_width="large")
     server.scene.configure_environment_map(None)
     server.scene.set_up_direction(app.up)
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"affviz: warning: serving on {host}: anyone who can reach it can see this dataset", file=sys.stderr)
+    if not access.is_loopback(host):
+        print(f"affviz: serving on {host}: only visitors with the token in their address can use it",
+              file=sys.stderr)
     sessions: dict[int, Session] = app.sessions
 
     @server.on_client_connect
@@ -191,19 +330,40 @@ def start_server(app: App, *, host: str = "127.0.0.1",
         if s is not None:
             s.close()
 
+    app.follow_journal()
+
     return server, sessions
 
 
 def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_only: bool = False,
-          models: list[str] | None = None) -> int:
+          models: list[str] | None = None, token: str | None = None, allow_add_model=(),
+          allow_model_code: bool = False) -> int:
+    """``affviz serve``. ``token``: the access token (default ``$AFFVIZ_TOKEN``; made up when bound beyond
+    loopback); ``allow_add_model``: folders the page may load checkpoints and prediction folders from;
+    ``allow_model_code``: the page may load ``module:factory`` specs."""
+    token = token if token is not None else access.token_from_env()
+    if token is not None and len(token) < 8:
+        raise AffvizError("the access token is too short (fewer than 8 characters)",
+                          fix="leave --token out to get a random one, or give a longer one")
+    for folder in allow_add_model:
+        if not Path(folder).is_dir():
+            raise AffvizError("--allow-add-model needs an existing folder", file=folder)
     if path is None and not DEMO_DATASET.exists():
         raise AffvizError("the bundled demo dataset is missing", file=DEMO_DATASET,
                           fix="run `affviz build-demo` or give a dataset folder: affviz serve PATH")
     ds = open_dataset(path or DEMO_DATASET)
-    app = App(ds, list(models) if models else [m for m in DEFAULT_MODELS], read_only=read_only)
-    server, _ = start_server(app, host=host, port=port)
-    url = f"http://{'localhost' if host in ('127.0.0.1', '::1') else host}:{server.get_port()}"
+    app = App(ds, list(models) if models else [m for m in DEFAULT_MODELS], read_only=read_only,
+              page_models=PageModels(allow_add_model, code=allow_model_code))
+    server, _ = start_server(app, host=host, port=port, token=token)
+    port = server.get_port()
+    wildcard = host in ("0.0.0.0", "::", "")
+    shown = "localhost" if access.is_loopback(host) else (socket.gethostname() if wildcard else host)
+    shown = f"[{shown}]" if ":" in shown else shown
+    query = f"/?token={app.token}" if app.token else ""
+    url = f"http://{shown}:{port}{query}"
     print(f"affviz: serving {ds.root} ({ds.format}, {len(ds)} samples) at {url}  (Ctrl+C to stop)", flush=True)
+    if app.token and wildcard:
+        print(f"affviz: from this machine: http://localhost:{port}{query}", flush=True)
     stop = threading.Event()
     try:
         while not stop.wait(1.0):

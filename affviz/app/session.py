@@ -10,12 +10,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
-from PIL import Image, ImageDraw, UnidentifiedImageError
+from PIL import Image, ImageDraw
 
+from affviz.app.access import limit_uploads
 from affviz.app.panes import Panes, Style, View, pane_key
+from affviz.app.text import md_code, md_escape
 from affviz.app.worker import LatestWorker
 from affviz.core import colormaps as cm
 from affviz.core.errors import AffvizError
+from affviz.core.images import read_image
 from affviz.core.metrics import sample_metrics
 from affviz.core.sample import InteractionImage, Sample
 
@@ -91,6 +94,7 @@ class Session:
         self._draw_lock = threading.RLock()
         self._building = True
         self._build_gui()
+        limit_uploads(client, MAX_UPLOAD, self._upload_refused)
         from affviz.app.editing import EditPanel  # editing mode (hooks: gt, views, show_sample, close)
 
         self.editor = EditPanel(self)
@@ -99,8 +103,17 @@ class Session:
 
     # --- messages ----------------------------------------------------------------------------------------
     def notify(self, title: str, body: str, *, error: bool = False) -> None:
+        """A message in the page (viser shows it as plain text: no escaping); an error's server paths are left
+        out (:meth:`App.public`)."""
+        if error:
+            body = self.app.public(body)
         self.client.add_notification(title, body, color="red" if error else None, auto_close_seconds=8.0,
                                      with_close_button=True)
+
+    def _upload_refused(self, name: str, size: int) -> None:
+        # On viser's event loop: the notification is only queued.
+        self.notify("Cannot do that", f"{name}: the upload is {size / 2**20:.1f} MB; the limit is "
+                    f"{MAX_UPLOAD // 2**20} MB. Nothing was kept — upload a smaller image.", error=True)
 
     def _job_failed(self, exc: BaseException) -> None:
         self.notify("Something failed", str(exc), error=True)
@@ -124,7 +137,7 @@ class Session:
     # --- GUI ---------------------------------------------------------------------------------------------
     def _build_gui(self) -> None:
         gui, ds, g = self.client.gui, self.ds, self.guarded
-        gui.add_markdown(f"**affviz** · `{ds.root.name}` · {ds.format} · {len(ds)} samples")
+        gui.add_markdown(f"**affviz** · {md_code(ds.root.name)} · {md_escape(ds.format)} · {len(ds)} samples")
 
         with gui.add_folder("Browse"):
             self.split = gui.add_dropdown("Split", (ALL, *ds.splits))
@@ -157,10 +170,19 @@ class Session:
             with gui.add_folder("Add a model", expand_by_default=False):
                 from affviz.models.registry import list_models
 
-                self.add_choice = gui.add_dropdown("Model", (*list_models(), FROM_TEXT))
-                self.add_text = gui.add_text("Checkpoint / folder", "",
-                                             hint="the model's checkpoint file; or, with 'Model: "
-                                                  f"{FROM_TEXT}', a folder of saved predictions or module:factory")
+                allowed = self.app.page_models
+                free_text = allowed.paths or allowed.code
+                self.add_choice = gui.add_dropdown("Model", (*list_models(), *((FROM_TEXT,) if free_text else ())))
+                if allowed.paths:
+                    hint = (f"a checkpoint file inside {allowed.describe()} (a path relative to it, or absolute); "
+                            f"or, with 'Model: {FROM_TEXT}', a folder of saved predictions there"
+                            + (" or module:factory" if allowed.code else ""))
+                elif allowed.code:
+                    hint = f"with 'Model: {FROM_TEXT}', a module:factory"
+                else:
+                    hint = ("this server loads registered models only (checkpoints and folders from the page are "
+                            "off: see affviz serve --allow-add-model)")
+                self.add_text = gui.add_text("Checkpoint / folder", "", hint=hint, disabled=not free_text)
                 self.add_btn = gui.add_button("Add model", icon="plus")
             self.status = gui.add_markdown("")
         self.ground_btn.on_click(g(lambda _: self.ground()))
@@ -217,7 +239,7 @@ class Session:
             return
         hit = next((i for i, sid in enumerate(self.ids) if text in sid), None)
         if hit is None:
-            self.status.content = f"No sample id containing `{text}` in the current list."
+            self.status.content = f"No sample id containing {md_code(text)} in the current list."
             return
         self.index = hit
         self.show_sample()
@@ -244,14 +266,15 @@ class Session:
         try:
             s = self.ds.sample(sid)
         except AffvizError as exc:
-            self.facts.content = f"**Cannot read sample `{sid}`:** {exc}"
+            self.facts.content = f"**Cannot read sample {md_code(sid)}:** {md_escape(self.app.public(exc))}"
             return
         self.sample = s
         self.answers.clear()
         self.panes.set_object(s.points, s.mesh)
-        labelled = ", ".join(s.labelled_affordances()) or "none"
-        self.facts.content = (f"Sample **{self.index + 1} of {len(self.ids)}**  \n`{s.id}`  \nclass **{s.object_class}**"
-                              f" · split **{s.split}** · {s.num_points} points  \nlabelled: {labelled}")
+        labelled = ", ".join(md_escape(a) for a in s.labelled_affordances()) or "none"
+        self.facts.content = (f"Sample **{self.index + 1} of {len(self.ids)}**  \n{md_code(s.id)}  \nclass "
+                              f"**{md_escape(s.object_class)}** · split **{md_escape(s.split)}** · {s.num_points} "
+                              f"points  \nlabelled: {labelled}")
         self._fill_queries()
         self.redraw()
         self.panes.frame_camera()
@@ -292,25 +315,16 @@ class Session:
             self.image_view.image = np.full((8, 8, 3), 240, np.uint8)
             return
         try:
-            with Image.open(info.path) as im:
-                self.image = np.asarray(im.convert("RGB"))
-        except (OSError, UnidentifiedImageError) as exc:
-            self.notify("Cannot read the image", f"{info.path}: {exc}", error=True)
+            self.image = read_image(info.path)   # pixel count checked before decoding
+        except AffvizError as exc:
+            self.notify("Cannot read the image", str(exc), error=True)
             return
         self.image_view.image = draw_boxes(self.image, info.subject_box, info.object_box)
 
     def on_upload(self) -> None:
         f = self.upload.value
-        if len(f.content) > MAX_UPLOAD:
-            raise AffvizError(f"the upload is {len(f.content) / 2**20:.1f} MB; the limit is 20 MB", file=f.name,
-                              fix="upload a smaller image")
-        try:
-            with Image.open(io.BytesIO(f.content)) as im:
-                im.load()
-                arr = np.asarray(im.convert("RGB"))
-        except (OSError, UnidentifiedImageError, Image.DecompressionBombError):
-            raise AffvizError("is not an image this app can read (JPEG, PNG, …)", file=f.name,
-                              fix="upload a JPEG or PNG picture") from None
+        # Bytes bounded (also while it arrives: limit_uploads), pixels checked before decoding, few decodes at once.
+        arr = read_image(f.content, name=f.name, max_bytes=MAX_UPLOAD)
         self.image = arr
         self.image_info = InteractionImage(path=f.name, affordance=self.aff.value)
         self.image_view.image = draw_boxes(arr, None, None)
@@ -323,7 +337,7 @@ class Session:
     def on_add_model(self) -> None:
         choice, text = self.add_choice.value, self.add_text.value.strip()
         spec = text if choice == FROM_TEXT else (f"{choice}={text}" if text else choice)
-        self.status.content = f"Loading `{spec}` …"
+        self.status.content = f"Loading {md_code(spec)} …"
 
         def done(slot, error) -> None:
             self.status.content = ""
@@ -332,7 +346,11 @@ class Session:
             else:
                 self.notify("Model added", f"{slot.name} now answers in every tab.")
 
-        self.app.add_model(spec, on_done=done)
+        try:
+            self.app.add_model(spec, on_done=done)   # what the operator allows (PageModels), else AffvizError
+        except AffvizError:
+            self.status.content = ""
+            raise
 
     def model_added(self, name: str) -> None:
         """Another model was loaded (by any tab): offer it here too, and ask it about the current sample."""
@@ -404,7 +422,8 @@ class Session:
                     what = getattr(self.image_info.path, "name", str(self.image_info.path))
                 self.answers[name] = Answer(values, ms, what)
                 self.redraw()
-            self.status.content = "  \n".join(f"**{n}**: {a.latency_ms:.0f} ms" for n, a in self.answers.items())
+            self.status.content = "  \n".join(f"**{md_escape(n)}**: {a.latency_ms:.0f} ms"
+                                              for n, a in self.answers.items())
 
         self.worker.submit(job)
 
@@ -442,7 +461,7 @@ class Session:
             views.append(View("argmax", "GT argmax", kind="colors", colors=colors))
             self.legend.content = "  \n".join(
                 f"<span style='color:rgb{tuple(int(c) for c in cm.CATEGORICAL[i % len(cm.CATEGORICAL)])}'>■</span>"
-                f" {a}" for i, a in enumerate(names))
+                f" {md_escape(a)}" for i, a in enumerate(names))
         self.legend.visible = bool(self.argmax.value and s.labels)
         return views
 
@@ -469,7 +488,7 @@ class Session:
                 continue
             m = sample_metrics(a.values, gt)
             f = lambda v, sc, d: "–" if np.isnan(v) else f"{v * sc:.{d}f}"  # noqa: E731
-            rows.append(f"| {name} | {f(m['auc'], 100, 1)} | {f(m['aiou'], 100, 1)} | {f(m['sim'], 1, 3)} | "
+            rows.append(f"| {md_escape(name)} | {f(m['auc'], 100, 1)} | {f(m['aiou'], 100, 1)} | {f(m['sim'], 1, 3)} | "
                         f"{f(m['mae'], 1, 3)} | {a.latency_ms:.0f} |")
         self.metrics_md.content = "\n".join(rows) if len(rows) > 2 else "Metrics appear once a model has answered."
 

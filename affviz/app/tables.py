@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
+from affviz.app.text import md_escape
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import aggregate, sample_metrics
 from affviz.evaluation import query_of
@@ -126,13 +127,13 @@ class DatasetTables:
                 continue
             t = aggregate(rows)
             f = lambda v, s, d: "–" if np.isnan(v) else f"{v * s:.{d}f}"  # noqa: E731
-            lines += [f"**{name}** on {split} ({len(rows)} tasks)", "", "| group | AUC | aIoU | SIM | MAE | n |",
-                      "|---|---|---|---|---|---|"]
+            lines += [f"**{md_escape(name)}** on {md_escape(split)} ({len(rows)} tasks)", "",
+                      "| group | AUC | aIoU | SIM | MAE | n |", "|---|---|---|---|---|---|"]
             groups = [("overall", t["overall"])] + [(f"class {k}", v) for k, v in t["object_class"].items()] + \
                      [(f"aff {k}", v) for k, v in t["affordance"].items()]
             for g, v in groups:
-                lines.append(f"| {g} | {f(v['auc'], 100, 1)} | {f(v['aiou'], 100, 1)} | {f(v['sim'], 1, 3)} | "
-                             f"{f(v['mae'], 1, 3)} | {v['n']} |")
+                lines.append(f"| {md_escape(g)} | {f(v['auc'], 100, 1)} | {f(v['aiou'], 100, 1)} | "
+                             f"{f(v['sim'], 1, 3)} | {f(v['mae'], 1, 3)} | {v['n']} |")
             lines.append("")
             if not hist_values:
                 hist_values = [r["auc"] for r in rows]

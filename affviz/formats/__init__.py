@@ -46,9 +46,8 @@ def open_dataset(path: str | Path, *, format: str | None = None, **options) -> D
     """Open a dataset folder. ``format`` is one of ``FORMATS`` (sniffed when None); ``options`` go to the format
     (e.g. ``setting="unseen"`` for LASO, ``setting="Unseen"`` for PIAD)."""
     root = Path(path)
-    name = format or detect_format(root)
-    backend = format_module(name).open(root, **options)
-    return Dataset(backend)
+    module = format_module(format or detect_format(root))
+    return Dataset.load(root, lambda: module.open(root, **options))
 
 
 __all__ = ["open_dataset", "detect_format", "Dataset", "FORMATS"]

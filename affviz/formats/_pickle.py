@@ -18,6 +18,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from affviz.core.errors import FormatError
+from affviz.formats.base import narrowing
 
 # What numpy (1.x and 2.x) and CPython emit for arrays, scalars, dtypes and bytes in protocols 0..5.
 _SAFE_GLOBALS = {
@@ -143,7 +144,9 @@ def sumsq(a: np.ndarray) -> float:
 
 
 def like_stored(values: np.ndarray, original: Any) -> Any:
-    """``values`` in the dtype and shape of the stored array (a list stays a list of floats)."""
+    """``values`` in the dtype and shape of the stored array (a list stays a list of floats). Never narrowing: an
+    int or bool array that cannot hold them exactly becomes float32 (see ``narrowing``)."""
     if isinstance(original, np.ndarray):
-        return np.asarray(values).astype(original.dtype).reshape(original.shape)
+        dtype = np.float32 if narrowing(original, np.asarray(values, np.float32)) else original.dtype
+        return np.asarray(values).astype(dtype).reshape(original.shape)
     return [float(v) for v in values]

@@ -30,10 +30,11 @@ from typing import Any
 import numpy as np
 
 from affviz.core.affordances import canonical
+from affviz.core.arrays import outside_unit, unit_range_problem
 from affviz.core.errors import AffvizError, FormatError, LabelError, Problem, ReadOnlyError
 from affviz.core.sample import Sample, Task
 from affviz.formats._pickle import PickleStyle, dump_pickle, load_pickle, pickle_style, like_stored, sumsq
-from affviz.formats.base import Backend, Changes, finite_points
+from affviz.formats.base import Backend, Changes, finite_points, narrowing
 from affviz.store import Store
 
 NAME = "affordancenet"
@@ -171,7 +172,8 @@ class AffordanceNetBackend(Backend):
             self.problems.append(Problem(f"coordinate is a {type(pts).__name__}, expected an (N, 3) float array; "
                                          "it is left out", file=path, entry=entry))
             return None
-        if (pts.ndim != 2 or pts.shape[1] < 3 or (pts.dtype.kind == "f" and not isfinite(sumsq(pts)))) and \
+        if (pts.ndim != 2 or pts.shape[1] < 3 or pts.shape[0] < 2 or
+                (pts.dtype.kind == "f" and not isfinite(sumsq(pts)))) and \
                 not finite_points(pts, file=path, entry=entry, problems=self.problems):
             return None
         n = pts.shape[0]
@@ -191,10 +193,10 @@ class AffordanceNetBackend(Backend):
                 if not self._odd_label(values, name, n, path, entry):
                     continue
             else:
-                flat = values if values.ndim == 1 else values.reshape(-1)
-                if not isfinite(flat.dot(flat)) and not np.isfinite(flat).all():  # NaN/inf make the sum non-finite
-                    self.problems.append(Problem(f"label {name!r} has NaN or infinite values; that channel is left "
-                                                 "out", file=path, entry=entry))
+                # One reduction over the bits finds NaN, inf and values outside [0, 1] (see core.arrays).
+                if outside_unit(values) and (why := unit_range_problem(values)):
+                    self.problems.append(Problem(f"label {name!r} is not soft labels: {why}; that channel is left "
+                                                 "out", file=path, entry=entry, fix="store scores in [0, 1]"))
                     continue
             channels[aff] = name
         return _Cloud(pts, label, channels)
@@ -227,9 +229,10 @@ class AffordanceNetBackend(Backend):
             self.problems.append(Problem(f"label {name!r} has {arr.size} values, expected {n} (one per point); "
                                          "that channel is left out", file=path, entry=entry))
             return False
-        if not np.isfinite(arr).all():
-            self.problems.append(Problem(f"label {name!r} has NaN or infinite values; that channel is left out",
-                                         file=path, entry=entry))
+        why = unit_range_problem(arr)
+        if why:
+            self.problems.append(Problem(f"label {name!r} is not soft labels: {why}; that channel is left out",
+                                         file=path, entry=entry, fix="store scores in [0, 1]"))
             return False
         return True
 
@@ -386,6 +389,15 @@ class AffordanceNetBackend(Backend):
                 f"channels per shape: {', '.join(cloud.channels) or 'none usable'})",
                 file=self.root / f"full_shape_{split}_data.pkl", entry=index,
                 fix="edit one of the stored channels")
+
+    def target_files(self, sample_id: str, affordance: str) -> list[Path]:
+        return [self.root / f"full_shape_{self._samples[sample_id][1]}_data.pkl"]
+
+    def widening(self, sample_id: str, affordance: str, values: np.ndarray) -> str | None:
+        _, split, index, cloud, _ = self._samples[sample_id]
+        name = cloud.channels.get(affordance)
+        why = narrowing(cloud.label[name], values) if name is not None else None
+        return f"full_shape_{split}_data.pkl entry {index}: label {name!r} {why}" if why else None
 
     def write_labels(self, changes: Changes, store: Store) -> None:
         by_split: dict[str, list[tuple[dict, str, np.ndarray]]] = {}

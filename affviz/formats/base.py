@@ -47,9 +47,28 @@ class Backend:
     def check_writable(self, sample_id: str, affordance: str) -> None:
         """Raise (ReadOnlyError, LabelError) if labels of this (sample, affordance) cannot be written back."""
 
+    def target_files(self, sample_id: str, affordance: str) -> list[Path]:
+        """The files a save of this channel rewrites (checked before the edit is journaled: no links, none outside
+        the dataset folder)."""
+        return []
+
+    def widening(self, sample_id: str, affordance: str, values: np.ndarray) -> str | None:
+        """Why the stored array's dtype must widen to hold ``values`` (said in the edit's note), or None."""
+        return None
+
     def write_labels(self, changes: Changes, store: Store) -> None:
         """Rewrite the files holding these labels through ``store.replace`` and update the in-memory copy."""
         raise ReadOnlyError(f"the {self.format} format is read-only", file=self.root)
+
+
+def narrowing(stored: object, values: np.ndarray) -> str | None:
+    """Why ``values`` do not survive being stored in the dtype of ``stored`` (an int or bool mask cannot hold soft
+    scores: uint8 turns 0.6 into 0), or None when they do. Writers then store float32 instead."""
+    if not isinstance(stored, np.ndarray) or stored.dtype.kind == "f":
+        return None
+    if stored.dtype.kind in "iub" and np.array_equal(values.astype(stored.dtype).astype(np.float32), values):
+        return None
+    return f"stored as {stored.dtype}, which cannot hold soft scores: widened to float32"
 
 
 def read_text_lines(path: Path) -> list[str]:
@@ -58,10 +77,19 @@ def read_text_lines(path: Path) -> list[str]:
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
+MIN_POINTS = 2   # fewer points cannot be normalised (no radius), evaluated (no AUC) or framed by the camera
+
+
 def finite_points(points: np.ndarray, *, file: Path | str, entry: object, problems: list[Problem]) -> bool:
-    """Record a problem and return False if the points are not (N, 3) finite numbers."""
+    """Record a problem and return False if the points are not (N, 3) finite numbers, N >= ``MIN_POINTS``."""
     if points.ndim != 2 or points.shape[1] < 3:
         problems.append(Problem(f"points have shape {points.shape}, expected (N, 3)", file=file, entry=entry))
+        return False
+    if points.shape[0] < MIN_POINTS:   # nothing to show, no radius to normalise by, no AUC
+        n = points.shape[0]
+        problems.append(Problem(f"the point cloud has {n} point{'' if n == 1 else 's'}; a sample needs at least "
+                                f"{MIN_POINTS}, so it is left out", file=file, entry=entry,
+                                fix="store the object's points (2048 in the official datasets)"))
         return False
     bad = ~np.isfinite(points[:, :3]).all(axis=1)
     if bad.any():

@@ -4,17 +4,29 @@ from __future__ import annotations
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 
-from affviz.core.errors import (AffvizError, ConflictError, LabelError, ReadOnlyError, UnknownAffordanceError,
+from affviz.core.errors import (AffvizError, LabelError, Problem, ReadOnlyError, UnknownAffordanceError,
                                 UnknownSampleError, WriteError)
 from affviz.core.sample import Sample, Task
 from affviz.formats.base import Backend
 from affviz.store import Draft, Edit, Store
 
 _CACHE_SIZE = 64
+
+
+def _kept(exc: AffvizError) -> AffvizError:
+    """The same error, saying that the edit is safe in the journal (and how to set it aside if it cannot be
+    written here)."""
+    fix = exc.fix
+    if isinstance(exc, ReadOnlyError):
+        fix = f"{fix}; or set the edit aside with `affviz journal DATASET --drop-pending`" if fix else \
+            "`affviz journal DATASET --drop-pending` sets the edit aside"
+    return type(exc)(exc.problem + "; the edit is kept in the journal and written by the next save", file=exc.file,
+                     entry=exc.entry, fix=fix)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -33,18 +45,36 @@ class Dataset(Sequence):
     the next save or ``flush()``.
     """
 
-    def __init__(self, backend: Backend):
+    def __init__(self, backend: Backend, *, reopen: Callable[[], Backend] | None = None,
+                 store: Store | None = None, files_at: int | None = None):
         self._backend = backend
-        self._store = Store(backend.root)
+        self._reopen = reopen            # builds a fresh backend from the files (after another process wrote them)
+        self._store = store or Store(backend.root)
         self._ids = list(backend.sample_ids())
         self._index = {sid: i for i, sid in enumerate(self._ids)}
         self._lock = threading.RLock()
         self._cache: OrderedDict[str, Sample] = OrderedDict()
-        # (sample_id, affordance) -> (pending edit ids, newest values): journaled, not yet in the files.
-        self._pending: dict[tuple[str, str], tuple[list[int], np.ndarray]] = {}
         journal = self._store.journal
-        if journal is not None:
-            self._pending = {k: v for k, v in journal.pending().items() if k[0] in self._index}
+        # The journal's newest edit id when the backend read the files: every edit up to it that is marked written
+        # is in what the backend holds; newer ones, and pending ones, are read from the journal.
+        self._files_at = files_at if files_at is not None else (journal.max_id() if journal else 0)
+        self._seen = -1                                   # the journal's newest id when _unsettled was computed
+        self._unsettled: set[tuple[str, str]] = set()
+        self._mine: set[int] = set()                      # ids of the edits this object journaled
+        if self._store.journal_error is not None:
+            backend.problems.append(Problem(self._store.journal_error.problem, file=self._store.journal_error.file,
+                                            fix=self._store.journal_error.fix))
+
+    @classmethod
+    def load(cls, root: Path, open_backend: Callable[[], Backend]) -> "Dataset":
+        """Open with ``open_backend`` while no other process is half-way through rewriting the files, so what it
+        reads and the journal agree; later saves re-open the same way when another process wrote the files."""
+        store = Store(root)
+        with store.read_lock():
+            journal = store.journal
+            files_at = journal.max_id() if journal is not None else 0
+            backend = open_backend()
+        return cls(backend, reopen=open_backend, store=store, files_at=files_at)
 
     # --- reading -------------------------------------------------------------------------------------------
     format = property(lambda self: self._backend.format)
@@ -79,24 +109,39 @@ class Dataset(Sequence):
         return f"<Dataset {self.format} {str(self.root)!r}: {len(self)} samples, splits {self.splits}>"
 
     def sample(self, sample_id: str) -> Sample:
-        """The sample with journal edits applied. Cached; labels and points are read-only arrays."""
+        """The sample with journal edits applied (from every process sharing the dataset). Cached; labels and points
+        are read-only arrays."""
         if sample_id not in self._index:
             raise UnknownSampleError(f"no sample {sample_id!r}", file=self.root,
                                      fix="see Dataset.ids for the sample ids")
         with self._lock:
+            self._follow_journal()
             if sample_id in self._cache:
                 self._cache.move_to_end(sample_id)
                 return self._cache[sample_id]
             s = self._backend.read_sample(sample_id)
             s.points = _frozen(s.points.astype(np.float32, copy=False))
             s.labels = {a: _frozen(v) for a, v in s.labels.items()}
-            for (sid, aff), (_, values) in self._pending.items():
-                if sid == sample_id:
+            affs = [aff for sid, aff in self._unsettled if sid == sample_id]
+            if affs:
+                for aff, (_, values) in self._store.journal.newest(sample_id, affs).items():
                     s.labels[aff] = _frozen(values)
             self._cache[sample_id] = s
             if len(self._cache) > _CACHE_SIZE:
                 self._cache.popitem(last=False)
             return s
+
+    def _follow_journal(self) -> None:
+        """When the journal moved on (an edit here or in another process), forget the cached samples and find the
+        channels whose values must come from the journal. One indexed query when nothing changed."""
+        journal = self._store.journal
+        if journal is None:
+            return
+        newest = journal.max_id()
+        if newest != self._seen:
+            self._unsettled = {k for k in journal.unsettled(self._files_at) if k[0] in self._index}
+            self._seen = newest
+            self._cache.clear()  # not just one id: derived samples (e.g. rotated copies) share labels
 
     def split_of(self, sample_id: str) -> str:
         return self._backend.sample_split(sample_id)
@@ -149,22 +194,25 @@ class Dataset(Sequence):
         sample = self.sample(sample_id)
         aff = self.resolve_affordance(affordance)
         arr = self._check_values(sample, aff, values)
-        self._backend.check_writable(sample_id, aff)
+        self._check_write(sample_id, aff)
+        widened = self._backend.widening(sample_id, aff, arr)
+        if widened:   # never narrow silently: the note of the edit says the stored dtype changes
+            note = f"{note}; {widened}" if note else widened
         with self._lock:
             journal = self._store.ensure_journal()
-            if expected_version is not None and journal.latest_id(sample_id, aff) != expected_version:
-                raise ConflictError(f"the {aff!r} labels of {sample_id!r} were saved by someone else since you "
-                                    "started editing", file=self.root,
-                                    fix="reload to see their version, or save again to overwrite it")
-            sample = self.sample(sample_id)  # re-read under the lock: another thread may have saved
-            before = sample.labels.get(aff)
-            edit = journal.append(sample_id, aff, before, arr, author=author, note=note, tool=tool, reverts=reverts)
-            ids = self._pending.get((sample_id, aff), ([], None))[0]
-            self._pending[(sample_id, aff)] = (ids + [edit.id], arr)
-            self._cache.clear()  # not just this id: derived samples (e.g. rotated copies) share its labels
+            # Check, before and append are one journal transaction: another process cannot save in between.
+            edit = journal.append(sample_id, aff, self.sample(sample_id).labels.get(aff), arr, author=author,
+                                  note=note, tool=tool, reverts=reverts, expected_version=expected_version,
+                                  conflict_file=self.root)
+            self._mine.add(edit.id)
         if write:
-            self.flush()
+            self._flush(key=(sample_id, aff))
         return edit
+
+    def _check_write(self, sample_id: str, aff: str) -> None:
+        self._backend.check_writable(sample_id, aff)
+        for path in self._backend.target_files(sample_id, aff):
+            self._store.check_target(path)
 
     def _check_values(self, sample: Sample, aff: str, values) -> np.ndarray:
         where = dict(file=self.root, entry=f"sample {sample.id!r}, affordance {aff!r}")
@@ -185,29 +233,103 @@ class Dataset(Sequence):
 
     @property
     def unsaved(self) -> list[tuple[str, str]]:
-        """(sample_id, affordance) pairs journaled but not yet written into the dataset files."""
-        return list(self._pending)
+        """(sample_id, affordance) pairs journaled but not yet written into the dataset files (by any process)."""
+        journal = self._store.journal
+        return [k for k in journal.pending() if k[0] in self._index] if journal is not None else []
 
     def flush(self) -> None:
         """Write every journaled edit not yet in the dataset files (one rewrite per file)."""
+        self._flush(key=None)
+
+    def _flush(self, *, key: tuple[str, str] | None) -> None:
+        """Under the write lock: re-read the files if another process wrote them since, then write each pending
+        channel's newest values. Raises the failure of ``key`` (or, with None, the first failure); the pending
+        edits of other channels that cannot be written now stay pending and do not block this one."""
         with self._lock:
-            if not self._pending:
+            journal = self._store.journal
+            if journal is None:
                 return
-            pending = dict(self._pending)
-            changes: dict[str, dict[str, np.ndarray]] = {}
-            for (sid, aff), (_, values) in pending.items():
-                changes.setdefault(sid, {})[aff] = values
             try:
                 with self._store.write_lock():
-                    self._backend.write_labels(changes, self._store)
+                    upto = journal.max_id()
+                    if self._reopen is not None and journal.written_since(self._files_at):
+                        self._reload_backend()
+                    pending = {k: v for k, v in journal.pending(upto=upto).items() if k[0] in self._index}
+                    errors = self._write(pending, journal)
+                    self._files_at, self._seen = upto, -1
             except WriteError as exc:
-                raise type(exc)(exc.problem + "; the edit is kept in the journal and written by the next save",
-                                file=exc.file, entry=exc.entry, fix=exc.fix) from exc
-            self._store.journal.mark_written([i for ids, _ in pending.values() for i in ids])
-            for key in pending:
-                if self._pending.get(key) is pending[key]:
-                    del self._pending[key]
+                raise _kept(exc) from exc
+            failed = {k: e for k, e in errors.items() if key is None or k == key}
+            if failed:
+                raise _kept(next(iter(failed.values())))
+
+    def _write(self, pending, journal) -> dict[tuple[str, str], AffvizError]:
+        """Write ``pending`` channels (all at once; on failure sample by sample); mark what was written. Returns the
+        errors of the channels that could not be written."""
+        changes: dict[str, dict[str, np.ndarray]] = {}
+        for (sid, aff), (_, values) in pending.items():
+            changes.setdefault(sid, {})[aff] = values
+        errors: dict[tuple[str, str], AffvizError] = {}
+        try:
+            self._backend.write_labels(changes, self._store)
+        except AffvizError as exc:
+            if len(changes) == 1:
+                errors = {k: exc for k in pending}
+            else:   # one sample whose file cannot be written must not hold the others back
+                for sid, affs in changes.items():
+                    try:
+                        self._backend.write_labels({sid: affs}, self._store)
+                    except AffvizError as one:
+                        errors.update({(sid, aff): one for aff in affs})
+        finally:
             self._cache.clear()
+        journal.mark_written([i for k, (ids, _) in pending.items() if k not in errors for i in ids])
+        return errors
+
+    def _reload_backend(self) -> None:
+        """Another process rewrote files since this one read them: read them again (under the write lock)."""
+        backend = self._reopen()
+        ids = list(backend.sample_ids())
+        if ids != self._ids:
+            raise WriteError(f"the dataset's files changed on disk since it was opened ({len(ids)} samples now, "
+                             f"{len(self._ids)} then)", file=self.root, fix="open the dataset again and save")
+        self._backend = backend
+        self._cache.clear()
+
+    def drop_pending(self, edit_ids: list[int] | None = None) -> list[int]:
+        """Set pending edits aside (all, or these ids): they will not be written, and stay in the journal
+        (``revert(id, to="after")`` brings one back). Returns the ids dropped."""
+        journal = self._store.ensure_journal()
+        with self._lock, self._store.write_lock():
+            ids = [i for ids, _ in journal.pending().values() for i in ids]
+            chosen = ids if edit_ids is None else sorted(set(ids) & set(edit_ids))
+            journal.mark_dropped(chosen)
+            self._seen = -1
+            self._cache.clear()
+        return chosen
+
+    def move_journal_aside(self) -> Path | None:
+        """Rename a damaged journal to ``journal.damaged-<time>.sqlite`` (nothing is deleted); saves start a new one."""
+        with self._lock:
+            moved = self._store.move_journal_aside()
+            self._files_at, self._seen = 0, -1
+            self._cache.clear()
+            self._backend.problems[:] = [p for p in self._backend.problems
+                                         if not (p.file and p.file.endswith("journal.sqlite"))]
+        return moved
+
+    def journal_version(self) -> int:
+        """The journal's newest edit id (0 without a journal): it moves whenever anyone, in any process, edits."""
+        journal = self._store.journal
+        return journal.max_id() if journal is not None else 0
+
+    def edits_since(self, edit_id: int, *, others_only: bool = False) -> list[Edit]:
+        """Journaled edits newer than ``edit_id``, oldest first; ``others_only``: those another ``Dataset`` (another
+        process, or another opening) made."""
+        journal = self._store.journal
+        if journal is None:
+            return []
+        return [e for e in journal.edits(since=edit_id) if not (others_only and e.id in self._mine)]
 
     def history(self, sample_id: str | None = None) -> list[Edit]:
         """Every journaled edit (of one sample, or all), oldest first, with time, author, note, tool, status."""
@@ -239,7 +361,9 @@ class Dataset(Sequence):
     def check_writable(self, sample_id: str, affordance: str) -> None:
         """Raise ReadOnlyError (what and why) if ``save_labels`` of this channel would be refused; writes nothing."""
         self.sample(sample_id)
-        self._backend.check_writable(sample_id, self.resolve_affordance(affordance))
+        self._check_write(sample_id, self.resolve_affordance(affordance))
+        if self._store.journal_error is not None:
+            self._store.ensure_journal()   # raises, with the fix
         journal = self._store.journal
         if (journal is not None and journal.read_only) or (journal is None and not os.access(self.root, os.W_OK)):
             raise ReadOnlyError("the dataset folder is read-only", file=self.root,

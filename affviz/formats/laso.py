@@ -27,10 +27,11 @@ from typing import Any
 import numpy as np
 
 from affviz.core.affordances import canonical
+from affviz.core.arrays import outside_unit, unit_range_problem
 from affviz.core.errors import AffvizError, FormatError, Problem, ReadOnlyError
 from affviz.core.sample import Sample, Task
 from affviz.formats._pickle import PickleStyle, dump_pickle, load_pickle, pickle_style, like_stored, sumsq
-from affviz.formats.base import Backend, Changes, finite_points
+from affviz.formats.base import Backend, Changes, finite_points, narrowing
 from affviz.store import Store
 
 NAME = "laso"
@@ -79,6 +80,7 @@ class LasoBackend(Backend):
         self.root = root
         self.setting = str(setting).lower()
         self.problems: list[Problem] = []
+        self._reported: set[tuple] = set()
         self._anno: dict[str, list] = {}
         self._objects: dict[str, dict] = {}
         self._style: dict[str, PickleStyle] = {}
@@ -212,6 +214,13 @@ class LasoBackend(Backend):
             if split_ == split:
                 self._classes_seen[cls] = None
 
+    def _report(self, problem: Problem) -> None:
+        """Record a problem found while reading a sample, once (samples are read again and again)."""
+        key = (problem.file, problem.entry, problem.message)
+        if key not in self._reported:
+            self._reported.add(key)
+            self.problems.append(problem)
+
     def _bad_entry(self, e: Any, anno_path: Path, i: int) -> None:
         if not isinstance(e, dict):
             msg = f"is a {type(e).__name__}, expected a dict; the entry is left out"
@@ -236,8 +245,9 @@ class LasoBackend(Backend):
             self.problems.append(Problem(f"mask has {arr.size} values, expected {n} to match {points_name}; "
                                          "the entry is left out", file=anno_path, entry=i))
             return False
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            self.problems.append(Problem("mask has NaN or infinite values; the entry is left out", file=anno_path,
+        why = unit_range_problem(arr)
+        if why:
+            self.problems.append(Problem(f"mask is not soft labels: {why}; the entry is left out", file=anno_path,
                                          entry=i, fix="replace them with scores in [0, 1]"))
             return False
         return True
@@ -255,7 +265,8 @@ class LasoBackend(Backend):
                                          "the shape is left out", file=obj_path, entry=shape_key))
             return None
         # One reduction finds any NaN/inf; finite_points then writes the detailed problem.
-        if pts.ndim != 2 or pts.shape[1] < 3 or (pts.dtype.kind == "f" and not isfinite(sumsq(pts))):
+        if pts.ndim != 2 or pts.shape[1] < 3 or pts.shape[0] < 2 or \
+                (pts.dtype.kind == "f" and not isfinite(sumsq(pts))):
             if not finite_points(pts, file=obj_path, entry=shape_key, problems=self.problems):
                 return None
         return int(pts.shape[0])
@@ -293,7 +304,16 @@ class LasoBackend(Backend):
         extra: dict[str, dict[str, Any]] = {}
         entries = self._entries[sample_id]
         for aff, idx in entries.items():
-            labels[aff] = np.asarray(anno[idx[0]]["mask"], dtype=np.float32).reshape(-1)
+            mask = anno[idx[0]]["mask"]
+            # Values outside [0, 1] are found here, not at opening: the check costs as much as the rest of the
+            # opening loop (see ``affviz bench laso-open``); ``affviz info`` reads every sample and lists them all.
+            if isinstance(mask, np.ndarray) and outside_unit(mask) and (why := unit_range_problem(mask)):
+                self._report(Problem(f"mask is not soft labels: {why}; the sample is shown without its {aff!r} "
+                                     "labels", file=self.root / f"anno_{split}.pkl", entry=idx[0],
+                                     fix="store scores in [0, 1]; or label it again here and save (that writes "
+                                         "every entry of the pair)"))
+                continue
+            labels[aff] = np.asarray(mask, dtype=np.float32).reshape(-1)
             key = (cls.lower(), aff)
             if key in self._questions:
                 questions[aff] = list(self._questions[key])
@@ -326,6 +346,17 @@ class LasoBackend(Backend):
                 f"{affordance!r} entry (its entries: {have})", file=self.root / f"anno_{split}.pkl",
                 entry=sample_id, fix="edit one of its affordances; affviz does not add entries to LASO's anno "
                                      "lists (that would change the official task list)")
+
+    def target_files(self, sample_id: str, affordance: str) -> list[Path]:
+        return [self.root / f"anno_{self._samples[sample_id][0]}.pkl"]
+
+    def widening(self, sample_id: str, affordance: str, values: np.ndarray) -> str | None:
+        split = self._samples[sample_id][0]
+        for i in self._entries[sample_id].get(affordance, ()):
+            why = narrowing(self._anno[split][i]["mask"], values)
+            if why:
+                return f"anno_{split}.pkl entry {i}: mask {why}"
+        return None
 
     def write_labels(self, changes: Changes, store: Store) -> None:
         by_split: dict[str, dict[int, np.ndarray]] = {}

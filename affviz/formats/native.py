@@ -29,9 +29,11 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from affviz.core.affordances import CANONICAL, canonical
+from affviz.core.arrays import MAX_ARRAY_BYTES, read_npy, read_npz_member
 from affviz.core.errors import FormatError, LabelError, Problem, ReadOnlyError, WriteError
 from affviz.core.sample import InteractionImage, Mesh, Sample, Task
 from affviz.formats.base import Backend, Changes, finite_points
+from affviz.formats.piad import LazyBoxImage
 from affviz.store import Store
 
 NAME = "affviz"
@@ -117,8 +119,14 @@ def _box(value: Any) -> tuple[float, float, float, float] | None:
     if isinstance(value, (list, tuple)) and len(value) == 4 and all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
         x1, y1, x2, y2 = (float(x) for x in value)
-        return (x1, y1, x2, y2)
-    raise ValueError(f"a box is [x1, y1, x2, y2], got {value!r}")
+        if np.isfinite((x1, y1, x2, y2)).all():   # JSON readers accept NaN and Infinity
+            return (x1, y1, x2, y2)
+    raise ValueError(f"a box is [x1, y1, x2, y2] of finite numbers, got {value!r}")
+
+
+def _label_count(shape: tuple[int, ...], n: int) -> str | None:
+    count = int(np.prod(shape, dtype=np.float64)) if shape else 1
+    return None if count == n else f"has {count} values, expected {n} (one per point)"
 
 
 def _npy_bytes(arr: np.ndarray) -> bytes:
@@ -128,19 +136,26 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 
 
 # --- reading geometry --------------------------------------------------------------------------------------
+def _points_header(shape: tuple[int, ...], dtype: np.dtype) -> str | None:
+    """Why a .npy header cannot be points (checked before the data is read), or None."""
+    if len(shape) != 2 or shape[1] < 3 or dtype.kind not in "fiu":
+        return "expected (N, 3) numbers, one row of x y z per point"
+    return None
+
+
 def read_points(path: Path) -> np.ndarray:
     """The points of a point file, (N, 3) float array (extra columns dropped). Raises FormatError naming the file."""
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
-            pts = np.load(path, allow_pickle=False)
+            pts = read_npy(path, expect=_points_header)   # the header is checked before the data is read
         elif suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 key = next((k for k in ("points", "xyz") if k in z.files), None)
                 if key is None:
                     raise FormatError(f"no 'points' or 'xyz' array in it (it has {z.files})", file=path,
                                       fix="store the coordinates under the name 'points'")
-                pts = z[key]
+                pts = read_npz_member(z, key, name=path, expect=_points_header)
         elif suffix == ".ply":
             import trimesh  # lazily: importing trimesh costs more than opening a dataset should
 
@@ -152,6 +167,9 @@ def read_points(path: Path) -> np.ndarray:
             if len(pts) == 0:
                 raise FormatError("open3d read no points from it", file=path, fix="check the file, or save it as PLY")
         elif suffix in (".xyz", ".txt", ".pts"):
+            if path.stat().st_size > MAX_ARRAY_BYTES:   # read whole below
+                raise FormatError(f"is {path.stat().st_size / 1e9:.1f} GB of text; affviz reads point text files up "
+                                  f"to {MAX_ARRAY_BYTES / 1e9:.1f} GB", file=path, fix="store the points as .npy")
             text = path.read_text(encoding="utf-8-sig").replace(",", " ")
             pts = np.loadtxt(io.StringIO(text), comments="#", ndmin=2, dtype=np.float64)
         else:
@@ -252,6 +270,9 @@ class NativeBackend(Backend):
         except json.JSONDecodeError as exc:
             raise FormatError(f"not valid JSON: {exc.msg}", file=path, entry=f"line {exc.lineno} column {exc.colno}",
                               fix="fix the JSON syntax (a JSON linter shows where)") from exc
+        except RecursionError:
+            raise FormatError("its JSON is nested too deeply to read", file=path,
+                              fix="a manifest is an object of samples, a few levels deep") from None
         except OSError as exc:
             raise FormatError(f"cannot read the manifest ({exc.strerror})", file=path) from exc
         if not isinstance(manifest, dict):
@@ -402,9 +423,12 @@ class NativeBackend(Backend):
         bad: dict[str, str] = {}
         with z:
             for aff, key in e.keys.items():
-                try:
-                    arr = z[key]
-                except Exception as exc:  # object arrays (pickles) and corrupt members
+                try:   # the member's header is checked first: a huge claimed shape is refused unread
+                    arr = read_npz_member(z, key, name=e.labels,
+                                          expect=lambda shape, dtype, n=n: _label_count(shape, n))
+                except FormatError as exc:  # object arrays (pickles), corrupt members, wrong sizes
+                    why = exc.problem
+                except Exception as exc:  # noqa: BLE001 — zipfile raises many kinds for corrupt archives
                     why = f"cannot read it ({exc})"
                 else:
                     why = self._label_problem(arr, n)
@@ -510,9 +534,20 @@ class NativeBackend(Backend):
                 except ValueError as exc:
                     self._problem(f"{name}: {exc}; the box is left out", entry=where)
                     boxes[name] = None
+                box = boxes[name]
+                if box is not None and (box[2] < box[0] or box[3] < box[1]):   # normalised, and said
+                    boxes[name] = (min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3]))
+                    self._problem(f"{name} {list(item[name])} has its corners in reverse order; it is read as "
+                                  f"{list(boxes[name])}", entry=where, fix="write boxes as [x1, y1, x2, y2] with "
+                                                                          "x1 <= x2 and y1 <= y2")
             meta = {k: v for k, v in item.items() if k not in ("path", "class", "affordance", *boxes)}
-            out.append(InteractionImage(path=path, affordance=_aff_name(item["affordance"]),
-                                        object_class=cls.strip().lower(), meta=meta, **boxes))
+            # Boxes are checked against the image's size (its header) when first used, or by ``affviz info``.
+            out.append(LazyBoxImage(path=path, affordance=_aff_name(item["affordance"]),
+                                    object_class=cls.strip().lower(), meta=meta,
+                                    boxes=(boxes["subject_box"], boxes["object_box"]),
+                                    on_problem=lambda exc, kind, where=where: self._problem(
+                                        exc.problem, file=self.manifest_path if kind == "box" else exc.file,
+                                        entry=where, fix=exc.fix)))
         return out
 
     # --- reading -----------------------------------------------------------------------------------------
@@ -605,6 +640,24 @@ class NativeBackend(Backend):
             key = e.keys.get(affordance, affordance)
             raise LabelError(f"the stored array {key!r} is unusable ({e.bad[affordance]}); not overwriting it",
                              file=e.labels, **where, fix="fix or remove that array in the file, then reopen")
+
+    def target_files(self, sample_id: str, affordance: str) -> list[Path]:
+        e = self._entries[sample_id]
+        return [self.manifest_path, e.labels or self.root / "labels", *([] if e.points else [self.root / "points"])]
+
+    def widening(self, sample_id: str, affordance: str, values: np.ndarray) -> str | None:
+        e = self._entries[sample_id]
+        key = e.keys.get(affordance)
+        if e.labels is None or key is None:
+            return None
+        try:
+            with np.load(e.labels, allow_pickle=False) as z:
+                stored = z[key]
+        except Exception:  # noqa: BLE001 — unreadable: check_writable has refused it already
+            return None
+        if np.issubdtype(stored.dtype, np.floating):
+            return None
+        return f"{e.labels.name}: {key!r} stored as {stored.dtype}, which cannot hold soft scores: widened to float32"
 
     def _new_file(self, folder: str, sample_id: str, suffix: str) -> Path:
         """A path for a file affviz adds: never one that exists or that another sample already names."""

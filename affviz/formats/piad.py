@@ -25,8 +25,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
+from struct import error as struct_error
 
 import numpy as np
 
@@ -43,6 +45,7 @@ NUM_POINTS = 2048
 # The 17 score columns, in file order, as PIAD spells them (no ``pull``; ``wrapgrasp`` without underscore).
 COLUMNS = ("grasp", "contain", "lift", "open", "lay", "sit", "support", "wrapgrasp", "pour", "move", "display",
            "push", "listen", "wear", "press", "cut", "stab")
+MAX_POINT_FILE = 64 * 1024 * 1024                     # the release's point files are ~0.4 MB
 _FIRST_SCORE = 5                                      # shape_id, class, x, y, z come first
 _TOKENS = _FIRST_SCORE + len(COLUMNS)
 # The reference's class order (its ``number_dict``, which fixes the training class ranges of Point_Train.txt).
@@ -153,7 +156,11 @@ class PairedBackend(Backend):
         for split, tasks in self._tasks.items():
             self._tasks[split] = [t for t in tasks if t.sample_id in self._files]
         for img in images:
-            img.subject_box  # noqa: B018 — reads the box file, recording a problem if it is broken
+            if isinstance(img, LazyBoxImage):
+                img.verify()   # reads the box file and the image, recording what is broken
+
+    def target_files(self, sample_id: str, affordance: str) -> list[Path]:
+        return [self._files[sample_id]]
 
     def writable_path(self, sample_id: str) -> Path:
         path = self._files[sample_id]
@@ -261,10 +268,13 @@ class PiadBackend(PairedBackend):
         self._class_images.setdefault((split, obj or ""), []).append(img)
         return img
 
-    def _box_problem(self, box_list: Path, i: int) -> Callable[[FormatError], None]:
-        def report(exc: FormatError) -> None:
-            self.problem(f"{exc.problem}; the image is shown without boxes", file=exc.file,
-                         entry=f"{box_list.name} line {i + 1}", fix=exc.fix)
+    def _box_problem(self, box_list: Path, i: int) -> Callable[[FormatError, str], None]:
+        img_list = box_list.with_name(box_list.name.replace("Box_", "Img_", 1))
+
+        def report(exc: FormatError, kind: str) -> None:
+            where = f"{(box_list if kind == 'box' else img_list).name} line {i + 1}"
+            self.problem(exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
+                         fix=exc.fix)
         return report
 
     def _test_tasks(self, split: str, images: list[InteractionImage | None], points: list[str | None]) -> list[Task]:
@@ -311,6 +321,11 @@ class PiadBackend(PairedBackend):
     def read_sample(self, sample_id: str) -> Sample:
         path = self._files[sample_id]
         try:
+            size = path.stat().st_size
+            if size > MAX_POINT_FILE:   # read whole below: refuse what no 2048-line point file is
+                raise self.fail(f"is {size / 1e6:.0f} MB; a PIAD point file ({NUM_POINTS} lines) is well under "
+                                f"{MAX_POINT_FILE / 1e6:.0f} MB, so it was not read", file=path,
+                                fix="restore the point file")
             data = path.read_bytes()
         except OSError as exc:
             raise self.fail(f"cannot read the point file ({exc.strerror or exc})", file=path) from None
@@ -319,13 +334,20 @@ class PiadBackend(PairedBackend):
         check_finite(self, points, path, lambda i: f"line {i + 1}")
         scores = values[:, 3:].astype(np.float32)
         labels = {}
+        nan = ~np.isfinite(scores)
+        bad = nan | (scores < 0) | (scores > 1)            # NaN compares False: it is in ``nan``
         for j, aff in enumerate(self.affordances):
-            bad = ~np.isfinite(scores[:, j])
-            if bad.any():
-                self.problem(f"the {COLUMNS[j]!r} column has NaN or infinite scores; the sample is shown without it",
-                             file=path, entry=f"line {int(np.argmax(bad)) + 1}")
-            else:
+            if not bad[:, j].any():
                 labels[aff] = scores[:, j].copy()
+            elif nan[:, j].any():
+                self.problem(f"the {COLUMNS[j]!r} column has NaN or infinite scores; the sample is shown without it",
+                             file=path, entry=f"line {int(np.argmax(nan[:, j])) + 1}")
+            else:
+                col = scores[:, j]
+                self.problem(f"the {COLUMNS[j]!r} column has {int(bad[:, j].sum())} scores outside [0, 1] (range "
+                             f"[{col.min():g}, {col.max():g}]); the sample is shown without it", file=path,
+                             entry=f"line {int(np.argmax(bad[:, j])) + 1}",
+                             fix="scores are soft labels in [0, 1]; fix the column (or label it again here)")
         split, cls = self._split[sample_id], self._class[sample_id]
         return Sample(id=sample_id, object_class=cls, split=split, points=points, labels=labels,
                       images=list(self._class_images.get((split, cls), [])),
@@ -497,6 +519,9 @@ def read_labelme_boxes(path: Path) -> tuple[Box | None, Box | None]:
         raise FormatError(f"cannot read the box file ({exc.strerror or exc})", file=path) from None
     except ValueError as exc:
         raise FormatError(f"is not valid JSON ({exc})", file=path, fix="restore the LabelMe file") from None
+    except RecursionError:
+        raise FormatError("is not a LabelMe file: its JSON is nested too deeply to read", file=path,
+                          fix="restore the LabelMe file") from None
     shapes = data.get("shapes") if isinstance(data, dict) else None
     if not isinstance(shapes, list):
         raise FormatError("has no 'shapes' list; not a LabelMe file", file=path)
@@ -517,26 +542,61 @@ def read_labelme_boxes(path: Path) -> tuple[Box | None, Box | None]:
 
 
 class LazyBoxImage(InteractionImage):
-    """An interaction image whose boxes are read from ``box_file`` on first access: opening never parses the
-    thousands of LabelMe files (each embeds its image as base64). A broken box file is reported through
-    ``on_problem`` and the image has no boxes. Assigning a box sets it."""
+    """An interaction image whose boxes are read from ``box_file`` (or given, ``boxes=``) on first access: opening
+    never parses the thousands of LabelMe files (each embeds its image as base64). Assigning a box sets it.
 
-    def __init__(self, *, on_problem: Callable[[FormatError], None] | None = None, **fields):
+    Problems go to ``on_problem(error, kind)`` (``kind`` "box" or "image"), each once: a broken box file (the image
+    then has no boxes), a box without area or reaching outside the image (kept as stored: the reference models get
+    what the dataset says), and — from :meth:`verify`, which ``affviz info`` and ``verify=True`` call — an image
+    file that is not an image, too large, or truncated.
+    """
+
+    def __init__(self, *, on_problem: Callable[[FormatError, str], None] | None = None,
+                 boxes: tuple[Box | None, Box | None] | None = None, **fields):
         super().__init__(**fields)
         self._on_problem = on_problem
+        self._given = boxes
         self._boxes: tuple[Box | None, Box | None] | None = None
+        self._verified = False
+
+    def _report(self, exc: FormatError, kind: str) -> None:
+        if self._on_problem is not None:
+            self._on_problem(exc, kind)
 
     def _load(self) -> tuple[Box | None, Box | None]:
         if self._boxes is None:
-            boxes: tuple[Box | None, Box | None] = (None, None)
-            if self.box_file is not None:
+            boxes: tuple[Box | None, Box | None] = self._given or (None, None)
+            if self._given is None and self.box_file is not None:
                 try:
                     boxes = read_labelme_boxes(self.box_file)
                 except FormatError as exc:
-                    if self._on_problem is not None:
-                        self._on_problem(exc)
+                    self._report(FormatError(f"{exc.problem}; the image is shown without boxes", file=exc.file,
+                                             entry=exc.entry, fix=exc.fix), "box")
             self._boxes = boxes
+            if boxes != (None, None):
+                self._check_boxes(boxes)
         return self._boxes
+
+    def _check_boxes(self, boxes: tuple[Box | None, Box | None]) -> None:
+        size = image_size(self.path)
+        where = self.box_file or self.path
+        for name, box in zip(("subject", "object"), boxes):
+            if box is None:
+                continue
+            why = box_problem(box, size)
+            if why:
+                self._report(FormatError(f"the {name} box {_fmt_box(box)} {why}; it is kept as stored", file=where,
+                                         fix="correct the box (x1, y1, x2, y2 in the image's pixels)"), "box")
+
+    def verify(self) -> None:
+        """Read the boxes and check the image file in full (decodes it); problems are reported, once."""
+        self._load()
+        if not self._verified:
+            self._verified = True
+            try:
+                check_image(self.path)
+            except FormatError as exc:
+                self._report(exc, "image")
 
     def _set(self, index: int, value: Box | None) -> None:
         if "_boxes" not in self.__dict__:      # the dataclass __init__ assigning its defaults
@@ -547,3 +607,78 @@ class LazyBoxImage(InteractionImage):
 
     subject_box = property(lambda self: self._load()[0], lambda self, v: self._set(0, v))  # type: ignore[assignment]
     object_box = property(lambda self: self._load()[1], lambda self, v: self._set(1, v))  # type: ignore[assignment]
+
+
+# --- image files ----------------------------------------------------------------------------------------------------
+BOX_TOLERANCE = 1.0   # pixels a box may reach past the image's edge (annotation tools snap to the border)
+
+
+def _fmt_box(box: Box) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in box) + ")"
+
+
+def box_problem(box: Box, size: tuple[int, int] | None) -> str | None:
+    """Why a box (x1, y1, x2, y2, corners sorted) is suspect: no area, or outside an image of ``size`` (w, h)."""
+    x1, y1, x2, y2 = box
+    if not x2 > x1 or not y2 > y1:
+        return "has no area"
+    if size is not None:
+        w, h = size
+        t = BOX_TOLERANCE
+        if x2 <= 0 or y2 <= 0 or x1 >= w or y1 >= h:
+            return f"lies outside the {w} x {h} image"
+        if x1 < -t or y1 < -t or x2 > w + t or y2 > h + t:
+            return f"reaches outside the {w} x {h} image"
+    return None
+
+
+def _open_image(path: Path):
+    from PIL import Image
+
+    with warnings.catch_warnings():  # PIL warns of bombs above its own limit; the callers check theirs
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        return Image.open(path)      # reads the header only
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from the image file's header, or None if it cannot be read (:func:`check_image` says why)."""
+    try:
+        with _open_image(path) as im:
+            return im.size
+    except Exception:  # noqa: BLE001 — PIL raises many kinds (and DecompressionBombError) for bad files
+        return None
+
+
+def check_image(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file that decodes in full (a JPEG at 1/8 scale: the whole file is still read).
+
+    Raises FormatError naming the file: missing, not an image, more than ``affviz.core.images.MAX_PIXELS`` pixels
+    (refused from the header, before decoding), or truncated.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    from affviz.core.images import MAX_PIXELS
+
+    fix = "restore the image, or save it again as JPEG or PNG"
+    try:
+        with _open_image(path) as im:
+            w, h = im.size
+            if w * h > MAX_PIXELS:
+                raise FormatError(f"the image is {w} x {h} pixels ({w * h / 1e6:.1f} Mpixel); affviz reads images "
+                                  f"up to {MAX_PIXELS / 1e6:g} Mpixel, so it is not shown", file=path,
+                                  fix="scale it down (e.g. to 4000 pixels on the long side)")
+            if im.format == "JPEG":
+                im.draft("RGB", (max(1, w // 8), max(1, h // 8)))
+            im.load()
+            return w, h
+    except FormatError:
+        raise
+    except Image.DecompressionBombError as exc:
+        raise FormatError(f"the image is too large to decode ({exc})", file=path,
+                          fix="scale it down (e.g. to 4000 pixels on the long side)") from None
+    except FileNotFoundError:
+        raise FormatError("the image file does not exist", file=path, fix=fix) from None
+    except UnidentifiedImageError:
+        raise FormatError("is not an image affviz can read (JPEG, PNG, ...)", file=path, fix=fix) from None
+    except (OSError, ValueError, SyntaxError, EOFError, struct_error) as exc:
+        raise FormatError(f"the image cannot be decoded ({exc})", file=path, fix=fix) from None

@@ -24,6 +24,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from affviz.core.affordances import canonical
+from affviz.core.arrays import read_npy
 from affviz.core.errors import FormatError, ReadOnlyError
 from affviz.core.sample import InteractionImage, Sample, Task
 from affviz.formats.base import Changes
@@ -36,6 +37,7 @@ SETTINGS = ("Seen", "Unseen_aff", "Unseen_obj")
 SPLITS = ("train", "val", "test")
 NUM_POINTS = 2048
 LABEL_COLUMN = 3
+MAX_COLUMNS = 64          # xyz, the label, and a few extra columns at most: a header claiming more is refused
 # GREAT's 24 affordances, in its index order, as PIADv2 spells them.
 AFFORDANCES = ("grasp", "contain", "lift", "open", "lay", "sit", "support", "wrapgrasp", "pour", "move", "display",
                "push", "listen", "wear", "press", "cut", "stab", "carry", "ride", "clean", "play", "beat", "speak",
@@ -150,8 +152,9 @@ class Piadv2Backend(PairedBackend):
             img = LazyBoxImage(path=path, affordance=aff, object_class=obj,
                                box_file=beside if beside.is_file() else None,
                                meta={"list_file": list_file.name, "line": i + 1},
-                               on_problem=lambda exc: self.problem(f"{exc.problem}; the image is shown without boxes",
-                                                                   file=exc.file, fix=exc.fix))
+                               on_problem=lambda exc, kind, where=f"{list_file.name} line {i + 1}": self.problem(
+                                   exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
+                                   fix=exc.fix))
             self._group_images.setdefault((split, obj, aff), []).append(img)
             out.append(img)
         return out
@@ -232,28 +235,37 @@ class Piadv2Backend(PairedBackend):
     # --- reading --------------------------------------------------------------------------------------------
     def read_sample(self, sample_id: str) -> Sample:
         path = self._files[sample_id]
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            raise self.fail(f"cannot read the .npy file ({exc})", file=path,
-                            fix="restore the file (it is truncated or not a numpy array)") from None
         aff = self._aff[sample_id]
-        if (not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[0] != NUM_POINTS
-                or arr.shape[1] <= LABEL_COLUMN or arr.dtype.kind not in "fiu"):
-            what = f"shape {arr.shape} {arr.dtype}" if isinstance(arr, np.ndarray) else type(arr).__name__
-            raise self.fail(f"holds {what}, expected ({NUM_POINTS}, 4) numbers: xyz and the {aff!r} label column",
-                            file=path)
+        expected = f"expected ({NUM_POINTS}, 4) numbers: xyz and the {aff!r} label column"
+
+        def expect(shape: tuple[int, ...], dtype: np.dtype) -> str | None:   # checked before the data is read
+            if len(shape) != 2 or shape[0] != NUM_POINTS or not LABEL_COLUMN < shape[1] <= MAX_COLUMNS \
+                    or dtype.kind not in "fiu":
+                return expected
+            return None
+
+        try:
+            arr = read_npy(path, expect=expect)
+        except FormatError as exc:
+            raise self.fail(f"cannot read the .npy file: {exc.problem}", file=path,
+                            fix=exc.fix or "restore the file (it is truncated or not a numpy array)") from None
         self._dtype[sample_id] = arr.dtype
         points = arr[:, :3].astype(np.float32)
         check_finite(self, points, path, lambda i: f"row {i}")
         split, cls = self._split[sample_id], self._class[sample_id]
         labels = {}
         column = arr[:, LABEL_COLUMN].astype(np.float32)
-        if np.isfinite(column).all():
-            labels[aff] = column
-        else:
+        if not np.isfinite(column).all():
             self.problem(f"the {aff!r} label column has NaN or infinite values; the sample is shown without it",
                          file=path, entry=f"row {int(np.argmax(~np.isfinite(column)))}")
+        elif column.min() < 0 or column.max() > 1:
+            out = (column < 0) | (column > 1)
+            self.problem(f"the {aff!r} label column has {int(out.sum())} values outside [0, 1] (range "
+                         f"[{column.min():g}, {column.max():g}]); the sample is shown without it", file=path,
+                         entry=f"row {int(np.argmax(out))}",
+                         fix="labels are soft scores in [0, 1]; fix the column (or label it again here)")
+        else:
+            labels[aff] = column
         return Sample(id=sample_id, object_class=cls, split=split, points=points, labels=labels,
                       images=list(self._group_images.get((split, cls, aff), [])),
                       meta={"file": str(path), "columns": int(arr.shape[1]),

@@ -8,6 +8,7 @@ import numpy as np
 
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import POSITIVE
+from affviz.core.sample import InteractionImage
 from affviz.formats.dataset import Dataset
 
 
@@ -15,7 +16,9 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
     """A JSON-ready summary of ``ds``. ``progress`` wraps the per-sample loop (e.g. tqdm) for big datasets.
 
     ``labelled[aff]`` counts samples with at least one point >= 0.5 for that affordance; ``questions`` and
-    ``images`` count the (class, affordance) pairs that have any. Samples that cannot be read are listed as problems.
+    ``images`` count the (class, affordance) pairs that have any. Samples that cannot be read are listed as problems,
+    and so is every interaction image that does not decode in full, is too large, or has a box without area or
+    reaching outside it (each image is decoded once).
     """
     samples_per_split: Counter = Counter()
     labelled: Counter = Counter()
@@ -23,6 +26,7 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
     pairs_with_questions: set[tuple[str, str]] = set()
     pairs_with_images: set[tuple[str, str]] = set()
     read_errors: list[dict] = []
+    images: dict[int, InteractionImage] = {}   # every interaction image once (samples of a class share theirs)
     ids = ds.ids
     for sid in (progress(ids) if progress else ids):
         try:
@@ -30,6 +34,8 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
         except AffvizError as exc:
             read_errors.append({"file": exc.file, "entry": exc.entry, "message": exc.problem, "fix": exc.fix})
             continue
+        for img in s.images:
+            images.setdefault(id(img), img)
         samples_per_split[s.split] += 1
         for aff, values in s.labels.items():
             if np.any(values >= POSITIVE):
@@ -40,10 +46,17 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
                 pairs_with_questions.add((s.object_class, aff))
         for img in s.images:
             pairs_with_images.add((img.object_class or s.object_class, img.affordance))
-    # Read after the loop: backends record problems they find while reading samples.
+    tasks = {split: ds.tasks(split) for split in ds.splits}
+    for t in (t for ts in tasks.values() for t in ts):
+        if t.image is not None:
+            images.setdefault(id(t.image), t.image)
+    todo = list(images.values())
+    for img in (progress(todo) if progress and todo else todo):
+        _check_image(img, read_errors)
+    # Read after the loops: backends record problems they find while reading samples, boxes and images.
     problems = [p.as_dict() for p in ds.problems]
     problems += [e for e in read_errors if e not in problems]
-    tasks_per_split = {split: len(ds.tasks(split)) for split in ds.splits}
+    tasks_per_split = {split: len(ts) for split, ts in tasks.items()}
     return {
         "path": str(ds.root),
         "format": ds.format,
@@ -62,6 +75,27 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
         "unsaved_edits": len(ds.unsaved),
         "problems": problems,
     }
+
+
+def _check_image(img: InteractionImage, errors: list[dict]) -> None:
+    """Check one interaction image (its file decodes in full; its boxes fit it). The formats' lazily read images
+    (``verify``) record what they find in the dataset's problems; any other image's problem goes to ``errors``."""
+    verify = getattr(img, "verify", None)
+    if verify is not None:
+        verify()
+        return
+    from affviz.formats.piad import box_problem, check_image
+
+    try:
+        size = check_image(img.path)
+    except AffvizError as exc:
+        errors.append({"file": exc.file, "entry": exc.entry, "message": exc.problem, "fix": exc.fix})
+        return
+    for name, box in (("subject", img.subject_box), ("object", img.object_box)):
+        why = box_problem(box, size) if box is not None else None
+        if why:
+            errors.append({"file": str(img.box_file or img.path), "entry": None,
+                           "message": f"the {name} box {box} {why}", "fix": "correct the box"})
 
 
 def format_summary(info: dict) -> str:

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from affviz.core.errors import AffvizError
+from affviz.core.arrays import read_npy, read_npz_member, unit_range_problem
+from affviz.core.errors import AffvizError, FormatError
 from affviz.store.atomic import replace_file
 
 MANIFEST = "affviz-predictions.json"
@@ -51,12 +52,22 @@ class PredictionFolder:
         mf = self.root / MANIFEST
         if mf.is_file():
             try:
-                self.manifest = json.loads(mf.read_text())
-            except (OSError, ValueError) as exc:
-                raise AffvizError(f"unreadable manifest ({exc})", file=mf) from None
+                self.manifest = json.loads(mf.read_text(encoding="utf-8"))
+            except (OSError, ValueError, RecursionError) as exc:
+                raise AffvizError(f"unreadable manifest ({type(exc).__name__}: {exc})", file=mf,
+                                  fix=f"fix or delete {MANIFEST} (it only says who made the predictions)") from None
+            if not isinstance(self.manifest, dict):
+                raise AffvizError(f"the manifest is a JSON {type(self.manifest).__name__}, expected an object "
+                                  '({"model": ..., "seeds": [...], ...})', file=mf,
+                                  fix=f"fix or delete {MANIFEST} (it only says who made the predictions)")
         self.name = name or self.root.name
         # The passes the predictions were made with (``affviz predict`` records them); tables show these.
-        self.seeds = tuple(self.manifest.get("seeds") or ())
+        seeds = self.manifest.get("seeds") or ()
+        if not isinstance(seeds, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                           for x in seeds):
+            raise AffvizError(f"'seeds' is {seeds!r}, expected a list of whole numbers", file=mf, entry="seeds",
+                              fix=f"fix or delete {MANIFEST}")
+        self.seeds = tuple(seeds)
         self._last: tuple[str, np.ndarray] | None = None
         self._npz = None
         if (self.root / NPZ).is_file():
@@ -76,23 +87,33 @@ class PredictionFolder:
             return task_id in self._npz.files
         return task_file(self.root, task_id).is_file()
 
-    def load(self, task_id: str) -> np.ndarray:
+    def load(self, task_id: str, num_points: int | None = None) -> np.ndarray:
+        """The saved scores (N,) float32 of a task, all in [0, 1]. With ``num_points``, an array of another length is
+        refused from its header, before its data is read. AffvizError naming the file and the task otherwise."""
         where = self.root / NPZ if self._npz is not None else task_file(self.root, task_id)
         if task_id not in self:
             raise AffvizError("has no saved prediction for this task", file=where, entry=task_id,
                               fix=f"run `affviz predict DATASET --model M --out {self.root}` for this split")
+
+        def expect(shape: tuple[int, ...], dtype: np.dtype) -> str | None:   # checked before the data is read
+            if dtype.kind not in "fiub":
+                return f"a prediction is (N,) real numbers in [0, 1], not {dtype}"
+            if len(shape) > 2 or (len(shape) == 2 and 1 not in shape):
+                return "a prediction is (N,) scores, one per point"
+            count = int(np.prod(shape, dtype=np.float64))
+            if num_points is not None and count != num_points:
+                return f"{count} scores, but the sample has {num_points} points"
+            return None
+
         try:
-            arr = self._npz[task_id] if self._npz is not None else np.load(where, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise AffvizError(f"not a readable array ({exc})", file=where, entry=task_id) from None
-        arr = np.asarray(arr)
-        if arr.ndim == 2 and 1 in arr.shape:  # (N, 1) as the reference models output, or (1, N)
-            arr = arr.reshape(-1)
-        if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.number):
-            raise AffvizError(f"holds an array of shape {arr.shape} ({arr.dtype}); a prediction is (N,) numbers",
-                              file=where, entry=task_id)
-        if not np.isfinite(arr).all():
-            raise AffvizError("holds NaN or infinite scores", file=where, entry=task_id)
+            arr = (read_npz_member(self._npz, task_id, name=where, expect=expect) if self._npz is not None
+                   else read_npy(where, expect=expect))
+        except FormatError as exc:
+            raise AffvizError(exc.problem, file=where, entry=task_id, fix=exc.fix) from None
+        arr = arr.reshape(-1)   # (N, 1) as the reference models output, or (1, N)
+        why = _scores_problem(arr)
+        if why:
+            raise AffvizError(f"holds {why}", file=where, entry=task_id, fix="save scores in [0, 1], one per point")
         return arr.astype(np.float32)
 
     def predict(self, points: np.ndarray, *, task: str | None = None, seed: int = 0, **_query) -> np.ndarray:
@@ -100,13 +121,21 @@ class PredictionFolder:
             raise AffvizError(f"the saved predictions of {self.name!r} answer dataset tasks only, not a new query",
                               file=self.root)
         if self._last is None or self._last[0] != task:  # eval asks once per seed: read the file once
-            self._last = (task, self.load(task))
+            self._last = (task, self.load(task, len(points)))
         arr = self._last[1]
         if arr.shape[0] != len(points):
             raise AffvizError(f"holds {arr.shape[0]} scores but the sample has {len(points)} points",
                               file=self.root / NPZ if self._npz is not None else task_file(self.root, task),
                               entry=task)
         return arr
+
+
+def _scores_problem(arr: np.ndarray) -> str | None:
+    """Why an array (N,) is not per-point scores (not real numbers, NaN / inf, outside [0, 1]), or None."""
+    if arr.dtype.kind not in "fiub":
+        return f"{arr.dtype} values; a prediction is real numbers in [0, 1]"
+    why = unit_range_problem(arr)
+    return f"scores that are not in [0, 1]: {why}" if why else None
 
 
 def write_prediction(root: Path, task_id: str, values: np.ndarray) -> None:

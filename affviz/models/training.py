@@ -22,6 +22,7 @@ import json
 import math
 import os
 import platform
+import re
 import shlex
 import sys
 import time
@@ -172,6 +173,29 @@ def load_weights(net, ckpt: dict, path: Path, name: str):
     return net.eval().requires_grad_(False)
 
 
+def load_resume_snapshot(path: Path) -> dict:
+    """A ``train(resume=True)`` snapshot, read like every checkpoint: ``weights_only`` (tensors and plain data).
+
+    A snapshot holds only tensors, numbers, strings and containers (the state dicts, the optimizer's state, numpy's
+    bit-generator state as a dict of ints, torch generator states as byte tensors), so nothing in it needs full
+    unpickling; a file that does (planted, or not written by affviz) is refused and never run. Raises
+    :class:`AffvizError` naming the file.
+    """
+    path = Path(path)
+    fix = "delete it to train from the start (a new one is written as training goes)"
+    try:
+        state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a planted, torn or foreign file can raise many things
+        blocked = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        why = (f"it holds a pickled Python object ({blocked.group(1)}) beyond tensors and plain data, which affviz "
+               "never unpickles" if blocked else f"it is not a readable snapshot ({type(exc).__name__})")
+        raise AffvizError(f"refusing the resume snapshot: {why}", file=path, fix=fix) from None
+    if not isinstance(state, dict):
+        raise AffvizError(f"refusing the resume snapshot: it holds a {type(state).__name__}, not a snapshot",
+                          file=path, fix=fix)
+    return state
+
+
 # ------------------------------------------------------------------------------------------------------ loop
 def _recipe_class(name: str):
     import importlib
@@ -250,7 +274,7 @@ def train(name: str, *, dataset: str | os.PathLike | object = DEMO_DATASET, out:
         run_key = {"name": name, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed, "total": total,
                    "config": recipe.checkpoint_config(), "objects": [o.id for o in objects]}
         if resume and snapshot.is_file():
-            state = torch.load(str(snapshot), map_location="cpu", weights_only=False)  # our own file
+            state = load_resume_snapshot(snapshot)
             if state.get("run") == run_key:
                 net.load_state_dict(state["model"])
                 opt.load_state_dict(state["optimizer"])

@@ -66,6 +66,18 @@ def remove_stale_temps(folder: Path) -> None:
         p.unlink(missing_ok=True)
 
 
+def remove_stale_temps_below(root: Path) -> None:
+    """``remove_stale_temps`` in every folder below ``root`` (hidden folders skipped, ``.affviz`` included)."""
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = [d for d in dirs if not d.startswith(".") or d == ".affviz"]
+        for name in files:
+            if TMP_MARK in name and name.startswith("."):
+                try:
+                    os.unlink(os.path.join(folder, name))
+                except OSError:
+                    pass
+
+
 def backup_once(path: Path, backup: Path) -> None:
     """Copy ``path`` to ``backup`` unless a backup is already there (the original is kept forever)."""
     if backup.exists() or not path.exists():

@@ -9,7 +9,9 @@ a channel being edited, replaced on every editing operation with the same durabi
 """
 from __future__ import annotations
 
+import shutil
 import sqlite3
+import tempfile
 import threading
 import time
 import zlib
@@ -18,11 +20,21 @@ from pathlib import Path
 
 import numpy as np
 
-from affviz.core.errors import WriteError
+from affviz.core.errors import ConflictError, FormatError, WriteError
 from affviz.store.atomic import _write_error
 
 PENDING = "pending"   # journaled, not yet in the dataset file
 WRITTEN = "written"   # in the dataset file
+DROPPED = "dropped"   # set aside by the user (``affviz journal --drop-pending``): never written, kept in the journal
+
+
+class CorruptJournalError(FormatError):
+    """``journal.sqlite`` is not a readable SQLite database (or is damaged inside)."""
+
+    def __init__(self, path: Path, exc: Exception):
+        super().__init__(f"the edit journal is damaged ({exc}); the dataset is opened read-only", file=path,
+                         fix=f"`affviz journal {Path(path).parent.parent} --move-aside` keeps it as "
+                             "journal.damaged-<time>.sqlite and starts a new one")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS edits (
@@ -124,17 +136,50 @@ class Journal:
         self.path = Path(path)
         self.read_only = read_only
         self._lock = threading.Lock()
+        self._copy: Path | None = None
+        if read_only:
+            self._db = self._open_read_only()
+            return
         try:
-            if read_only:  # a read-only folder: WAL cannot make its -shm file, so read the file as immutable
-                self._db = sqlite3.connect(f"file:{self.path}?immutable=1", uri=True, check_same_thread=False)
-                return
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
             self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk before append() returns
-            self._db.executescript(_SCHEMA)
-        except sqlite3.Error as exc:
+        except sqlite3.DatabaseError as exc:
+            if _damaged(exc):
+                raise CorruptJournalError(self.path, exc) from None
             raise WriteError(f"cannot open the edit journal: {exc}", file=self.path,
                              fix="check that the dataset folder is writable and the disk not full") from exc
+        try:
+            self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk before append() returns
+            self._db.executescript(_SCHEMA)
+            self._db.execute("SELECT COUNT(*) FROM edits").fetchone()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            if _damaged(exc):
+                raise CorruptJournalError(self.path, exc) from None
+            raise WriteError(f"cannot open the edit journal: {exc}", file=self.path,
+                             fix="check that the dataset folder is writable and the disk not full") from exc
+
+    def _open_read_only(self) -> sqlite3.Connection:
+        """A read-only folder: SQLite cannot make the WAL's ``-shm`` file there, and ``immutable`` reads ignore the
+        ``-wal`` file (where the newest edits may still be), so a journal with a WAL is read from a private copy."""
+        target = self.path
+        if Path(f"{self.path}-wal").exists():
+            self._copy = Path(tempfile.mkdtemp(prefix="affviz-journal-"))
+            try:
+                for suffix in ("", "-wal"):
+                    shutil.copyfile(f"{self.path}{suffix}", self._copy / f"{Journal.FILE}{suffix}")
+            except OSError as exc:
+                raise WriteError(f"cannot read the edit journal ({exc.strerror or exc})", file=self.path) from None
+            target = self._copy / Journal.FILE
+        uri = f"file:{target}?mode=ro" if self._copy else f"file:{target}?immutable=1"
+        try:
+            db = sqlite3.connect(uri, uri=True, check_same_thread=False)
+            db.execute("SELECT COUNT(*) FROM edits").fetchone()
+        except sqlite3.DatabaseError as exc:
+            if _damaged(exc):
+                raise CorruptJournalError(self.path, exc) from None
+            raise WriteError(f"cannot read the edit journal: {exc}", file=self.path) from None
+        return db
 
     @classmethod
     def existing(cls, folder: Path) -> "Journal | None":
@@ -144,19 +189,27 @@ class Journal:
             return None
         try:
             return cls(path)
+        except CorruptJournalError:
+            raise
         except WriteError:
             return cls(path, read_only=True)
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
+        if self._copy is not None:
+            shutil.rmtree(self._copy, ignore_errors=True)
 
     def _run(self, sql: str, args: tuple = (), *, write: bool = False) -> sqlite3.Cursor:
         if write and self.read_only:
             raise _write_error(PermissionError(13, "read-only file system"), self.path, "write the edit journal")
         try:
             return self._db.execute(sql, args)
-        except sqlite3.OperationalError as exc:
+        except sqlite3.DatabaseError as exc:
+            if _damaged(exc):
+                raise CorruptJournalError(self.path, exc) from None
+            if not isinstance(exc, sqlite3.OperationalError):
+                raise WriteError(f"edit journal error: {exc}", file=self.path) from exc
             if "disk" in str(exc) or "full" in str(exc):
                 raise WriteError("cannot write the edit journal: the disk is full", file=self.path,
                                  fix="free some space and save again") from exc
@@ -166,33 +219,94 @@ class Journal:
 
     def append(self, sample_id: str, affordance: str, before: np.ndarray | None, after: np.ndarray, *,
                author: str | None = None, note: str | None = None, tool: str | None = None,
-               reverts: int | None = None) -> Edit:
-        """Durably record one edit (status pending) and return it."""
+               reverts: int | None = None, expected_version: int | None = None,
+               conflict_file: Path | None = None) -> Edit:
+        """Durably record one edit (status pending) and return it. ``before``: the values in the dataset files,
+        used where the channel has no edit yet (else its newest edit's values are the ``before``).
+
+        ``expected_version``: refuse with ConflictError unless the channel's newest edit is still that one; the check
+        and the append are one write transaction (``BEGIN IMMEDIATE``), so two processes cannot both pass it."""
         now = time.time()
         with self._lock:
-            cur = self._run(
-                "INSERT INTO edits (time, author, note, tool, sample_id, affordance, num_points, before, after,"
-                " status, reverts) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (now, author, note, tool, sample_id, affordance, int(after.shape[0]), _pack(before), _pack(after),
-                 PENDING, reverts), write=True)
-            edit_id = cur.lastrowid
+            self._run("BEGIN IMMEDIATE", write=True)
+            try:
+                latest = self._latest(sample_id, affordance)
+                if latest:   # the channel's values now are its newest edit's, whichever process made it
+                    before = _unpack(self._run("SELECT after FROM edits WHERE id = ?", (latest,)).fetchone()[0])
+                if expected_version is not None:
+                    if latest != expected_version:
+                        raise ConflictError(
+                            f"the {affordance!r} labels of {sample_id!r} were saved by someone else (edit #{latest}) "
+                            f"since you started editing (from version {expected_version})",
+                            file=conflict_file or self.path,
+                            fix="reload to see their version, or save again to overwrite it")
+                cur = self._run(
+                    "INSERT INTO edits (time, author, note, tool, sample_id, affordance, num_points, before, after,"
+                    " status, reverts) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (now, author, note, tool, sample_id, affordance, int(after.shape[0]), _pack(before),
+                     _pack(after), PENDING, reverts), write=True)
+                edit_id = cur.lastrowid
+                self._run("COMMIT", write=True)
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
         return Edit(edit_id, now, author, note, tool, sample_id, affordance, int(after.shape[0]), PENDING, reverts)
 
     def mark_written(self, edit_ids: list[int]) -> None:
+        self._mark(edit_ids, WRITTEN)
+
+    def mark_dropped(self, edit_ids: list[int]) -> None:
+        """Set pending edits aside: they are never written, and stay in the journal (``revert(id, to="after")``)."""
+        self._mark(edit_ids, DROPPED)
+
+    def _mark(self, edit_ids: list[int], status: str) -> None:
         if not edit_ids:
             return
         with self._lock:
             self._run("BEGIN", write=True)
             try:
-                self._db.executemany("UPDATE edits SET status = ? WHERE id = ?", [(WRITTEN, i) for i in edit_ids])
+                self._db.executemany("UPDATE edits SET status = ? WHERE id = ? AND status = ?",
+                                     [(status, i, PENDING) for i in edit_ids])
                 self._run("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
                 raise
 
-    def edits(self, sample_id: str | None = None, *, status: str | None = None) -> list[Edit]:
+    def max_id(self) -> int:
+        """The newest edit's id (0 for an empty journal): when it moves, someone (any process) edited."""
+        with self._lock:
+            return int(self._run("SELECT MAX(id) FROM edits").fetchone()[0] or 0)
+
+    def newest(self, sample_id: str, affordances: list[str] | None = None) -> dict[str, tuple[int, np.ndarray]]:
+        """Per affordance of one sample: (id, values after) of its newest edit, whatever its status."""
+        with self._lock:
+            rows = self._run("SELECT e.affordance, e.id, e.after FROM edits e JOIN (SELECT affordance, MAX(id) AS m"
+                             " FROM edits WHERE sample_id = ? AND status != ? GROUP BY affordance) n ON e.id = n.m",
+                             (sample_id, DROPPED)).fetchall()
+        return {aff: (i, _unpack(blob)) for aff, i, blob in rows if affordances is None or aff in affordances}
+
+    def written_since(self, since: int) -> bool:
+        """True when some edit newer than ``since`` was written into the dataset files (by any process)."""
+        with self._lock:
+            return self._run("SELECT 1 FROM edits WHERE id > ? AND status = ? LIMIT 1",
+                             (since, WRITTEN)).fetchone() is not None
+
+    def unsettled(self, since: int) -> set[tuple[str, str]]:
+        """(sample, affordance) channels whose files may not hold their newest edit: an edit still pending, or one
+        newer than ``since`` (the journal's newest id when the caller last read the files)."""
+        with self._lock:
+            rows = self._run("SELECT DISTINCT sample_id, affordance FROM edits WHERE status = ? OR (id > ? AND "
+                             "status != ?)", (PENDING, since, DROPPED)).fetchall()
+        return {(s, a) for s, a in rows}
+
+    def edits(self, sample_id: str | None = None, *, status: str | None = None, since: int = 0) -> list[Edit]:
         sql, args = f"SELECT {_COLUMNS} FROM edits", []
         conds = []
+        if since:
+            conds.append("id > ?")
+            args.append(since)
         if sample_id is not None:
             conds.append("sample_id = ?")
             args.append(sample_id)
@@ -213,8 +327,11 @@ class Journal:
     def latest_id(self, sample_id: str, affordance: str) -> int:
         """Id of the newest edit of one channel (0 if it was never edited): its version, for conflict checks."""
         with self._lock:
-            row = self._run("SELECT MAX(id) FROM edits WHERE sample_id = ? AND affordance = ?",
-                            (sample_id, affordance)).fetchone()
+            return self._latest(sample_id, affordance)
+
+    def _latest(self, sample_id: str, affordance: str) -> int:
+        row = self._run("SELECT MAX(id) FROM edits WHERE sample_id = ? AND affordance = ? AND status != ?",
+                        (sample_id, affordance, DROPPED)).fetchone()
         return int(row[0] or 0)
 
     def values(self, edit_id: int) -> tuple[np.ndarray | None, np.ndarray]:
@@ -225,15 +342,22 @@ class Journal:
             raise KeyError(edit_id)
         return _unpack(row[0]), _unpack(row[1])
 
-    def pending(self) -> dict[tuple[str, str], tuple[list[int], np.ndarray]]:
-        """The newest values of every (sample, affordance) with edits not yet in the dataset files."""
-        out: dict[tuple[str, str], tuple[list[int], np.ndarray]] = {}
+    def pending(self, *, upto: int | None = None) -> dict[tuple[str, str], tuple[list[int], np.ndarray]]:
+        """Every (sample, affordance) with edits not yet in the dataset files (of ids <= ``upto``): the pending ids
+        and the channel's **newest** values — those of its newest edit, pending or not. A pending edit never
+        overrides a newer one (another process may have saved the channel since the one that left it pending)."""
+        cond, args = ("status = ?", (PENDING,)) if upto is None else ("status = ? AND id <= ?", (PENDING, upto))
         with self._lock:
-            rows = self._run("SELECT id, sample_id, affordance, after FROM edits WHERE status = ? ORDER BY id",
-                             (PENDING,)).fetchall()
-        for edit_id, sid, aff, blob in rows:
-            ids = out[(sid, aff)][0] if (sid, aff) in out else []
-            out[(sid, aff)] = (ids + [edit_id], _unpack(blob))
+            rows = self._run(f"SELECT id, sample_id, affordance FROM edits WHERE {cond} ORDER BY id", args).fetchall()
+            ids: dict[tuple[str, str], list[int]] = {}
+            for edit_id, sid, aff in rows:
+                ids.setdefault((sid, aff), []).append(edit_id)
+            out = {}
+            for (sid, aff), pend in ids.items():
+                blob = self._run("SELECT after FROM edits WHERE id = (SELECT MAX(id) FROM edits WHERE sample_id = ?"
+                                 " AND affordance = ? AND status != ?" + ("" if upto is None else " AND id <= ?") +
+                                 ")", (sid, aff, DROPPED) + (() if upto is None else (upto,))).fetchone()[0]
+                out[(sid, aff)] = (pend, _unpack(blob))
         return out
 
     # --- drafts: unsaved work of the viewer ---------------------------------------------------------------
@@ -285,3 +409,8 @@ class Journal:
             cur = self._run("DELETE FROM drafts WHERE session = ? AND sample_id = ? AND affordance = ?",
                             (session, sample_id, affordance), write=True)
         return cur.rowcount > 0
+
+
+def _damaged(exc: sqlite3.DatabaseError) -> bool:
+    msg = str(exc).lower()
+    return "not a database" in msg or "malformed" in msg or "corrupt" in msg or "file is encrypted" in msg

@@ -177,12 +177,13 @@ def test_click_paints_undo_restores_and_save_reaches_the_laso_files(laso_copy, s
     assert 0 < hit.sum() < len(old) // 2
     assert np.all(new[hit] > old[hit])                       # raised towards the target value 1 ...
     assert (new[hit] == 1.0).any()                           # ... reaching it at the dab's centre
-    # The journal says who did it, and with which tool.
+    # The journal says who did it (the typed name and the tab's connection), and with which tool.
     code = ("import sys, affviz; e = affviz.open_dataset(sys.argv[1]).history(sys.argv[2])[-1]; "
-            "print(e.author, e.tool, e.affordance)")
+            "print(e.author, e.tool, e.affordance, sep='|')")
     out = subprocess.run([sys.executable, "-c", code, str(root), sid], cwd=REPO, capture_output=True, text=True,
-                         timeout=120, check=True).stdout.split()
-    assert out[-3:] == ["ana", "brush-set", aff]
+                         timeout=120, check=True).stdout.strip().splitlines()[-1].split("|")
+    assert re.fullmatch(r"ana \(via 127\.0\.0\.1, tab \d+\)", out[0]), out
+    assert out[1:] == ["brush-set", aff]
 
 
 def test_box_select_then_set(laso_copy, serve, open_page):
@@ -283,7 +284,7 @@ def test_two_tabs_a_save_refreshes_the_other_and_a_stale_save_is_refused(laso_co
     # The History lists the three saves with their authors.
     b.field("Journaled edit").click()
     options = b.page.get_by_role("option").all_inner_texts()
-    assert [o.split(" · ")[3] for o in options[:3]] == ["ben", "ana", "ana"], options
+    assert [o.split(" · ")[3].split(" (via ")[0] for o in options[:3]] == ["ben", "ana", "ana"], options
     # "Revert to this" on ana's second save brings her labels back (as a new edit), in the files too.
     b.page.get_by_role("option", name=options[1], exact=True).click()
     b.click("Revert to this")

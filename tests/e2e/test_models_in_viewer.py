@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tests.e2e.browser import drawn_count, reddish
+from tests.e2e.browser import AffvizServer, drawn_count, reddish
 from tests.e2e.conftest import QUESTION_MODEL
 
 
@@ -33,8 +33,16 @@ def test_prediction_folder_on_the_command_line_is_a_pane(start_server, laso_dir,
     assert reddish(img2, boxes2[1]) > 0
 
 
-def test_models_added_from_the_page_become_panes(start_server, laso_dir, saved_height, open_page):
-    server = start_server(laso_dir, [QUESTION_MODEL])
+@pytest.fixture
+def allowing_server(laso_dir, saved_height):
+    """A server that lets the page add prediction folders from the one holding ``saved_height``."""
+    server = AffvizServer(laso_dir, [QUESTION_MODEL], extra_args=("--allow-add-model", str(saved_height.parent)))
+    yield server
+    server.stop()
+
+
+def test_models_added_from_the_page_become_panes(allowing_server, saved_height, open_page):
+    server = allowing_server
     page = open_page(server)
     page.wait_panes(3, red_in=(0, 1))                    # GT, question model, difference
     page.page.get_by_text("Add a model", exact=True).click()
