@@ -142,7 +142,7 @@ class Journal:
             return
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
-            self._db.execute("PRAGMA journal_mode=WAL")
+            _while_locked(lambda: self._db.execute("PRAGMA journal_mode=WAL"))
         except sqlite3.DatabaseError as exc:
             if _damaged(exc):
                 raise CorruptJournalError(self.path, exc) from None
@@ -150,7 +150,7 @@ class Journal:
                              fix="check that the dataset folder is writable and the disk not full") from exc
         try:
             self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk before append() returns
-            self._db.executescript(_SCHEMA)
+            _while_locked(lambda: self._db.executescript(_SCHEMA))
             self._db.execute("SELECT COUNT(*) FROM edits").fetchone()
         except sqlite3.DatabaseError as exc:
             self._db.close()
@@ -414,3 +414,16 @@ class Journal:
 def _damaged(exc: sqlite3.DatabaseError) -> bool:
     msg = str(exc).lower()
     return "not a database" in msg or "malformed" in msg or "corrupt" in msg or "file is encrypted" in msg
+
+
+def _while_locked(step, *, seconds: float = 30.0):
+    """Run ``step``, retrying while another process holds the database: two processes creating one journal at once
+    make SQLite answer "database is locked" to the switch to WAL without waiting on its busy timeout."""
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            return step()
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)
