@@ -63,7 +63,7 @@ def connect(srv: ServeProcess, **kw) -> RawClient:
 def add_model_from_page(c: RawClient, choice: str, text: str) -> None:
     c.set_value(c.widget("GuiDropdownMessage", "Model"), choice)   # a raw client may send any value
     c.set_value(c.widget("GuiTextMessage", "Checkpoint / folder"), text)
-    time.sleep(0.2)
+    time.sleep(1.0)   # the server applies the values before the click (a loaded machine is slow)
     c.click(c.widget("GuiButtonMessage", "Add model"))
 
 
