@@ -6,6 +6,11 @@ fill the query widgets, frame the camera, submit the question) with a real headl
 LASO-layout folder. The model's answer follows on the tab's worker thread and is not counted; each switch starts once
 the previous answer is drawn. Targets (the issue): p50 <= 30 ms at 2048 points, <= 150 ms at 100k.
 
+``viewer/orbit-to-frames``: orbiting a 4-pane view (GT, two models, difference) by dragging in the browser, the
+server-side time from each camera message's arrival to the pane frames' new poses being queued to the tab (the
+panes are laid out in the camera's image plane on every camera update; only frame poses travel, never points).
+No target; the hop back to the browser and its next frame (~16 ms) are not in it.
+
 ``viewer/question-roundtrip``: in the browser, on ``affviz serve`` of a 2048-point LASO folder with a
 question-dependent model, type a question, click Ground, and watch the tab's frames until the model pane's pixels
 change: from the click (as the page receives it) to the browser's swap time of the first frame with the new colours.
@@ -64,6 +69,20 @@ def ramp_axis(text: str) -> int:
 
 def question(**kwargs):
     return QuestionRamp()
+
+
+class HeightRamp(QuestionRamp):
+    """A second instant model (height ramp), so the viewer shows four panes: GT, two models, difference."""
+
+    name = "bench-height"
+
+    def predict(self, points, *, text=None, image=None, boxes=None, knowledge=None, seed=0):
+        z = np.asarray(points, dtype=np.float64)[:, 2]
+        return ((z - z.min()) / (np.ptp(z) + 1e-12)).astype(np.float32)
+
+
+def height(**kwargs):
+    return HeightRamp()
 
 
 # --- fixtures --------------------------------------------------------------------------------------------
@@ -149,6 +168,52 @@ def _switch_times(browser, num_points: int, repeat: int) -> list[float]:
                 out.append(ms)
         _wait_answered(session)
         page.close()
+        return out
+    finally:
+        if server is not None:
+            with contextlib.redirect_stdout(sys.stderr):
+                server.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --- (c) orbit: a camera update -> the pane frames moved -------------------------------------------------
+def _orbit_latencies(browser, drags: int) -> list[float]:
+    """Orbit a 4-pane view by dragging in the browser; per camera message the server received, the time from its
+    arrival (viser stamps it) to the pane frames' new poses being queued to the tab (``Panes.latencies``). The
+    network hop back and the browser's next frame are not in it (about one frame, 16 ms at 60 Hz)."""
+    from affviz.app.server import App, start_server
+    from affviz.formats import open_dataset
+
+    tmp = Path(tempfile.mkdtemp(prefix="affviz-bench-viewer-"))
+    server = None
+    try:
+        make_laso(tmp / "laso", num_points=2048)
+        app = App(open_dataset(tmp / "laso"), [MODEL, "affviz.benchmarks.viewer:height"])
+        with contextlib.redirect_stdout(sys.stderr):
+            server, sessions = start_server(app, host="127.0.0.1", port=0)
+        page = _open_tab(browser, f"http://localhost:{server.get_port()}")
+        session = next(iter(sessions.values()))
+        _wait_answered(session)
+        deadline = time.monotonic() + 60
+        while len(session.panes.order) != 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if len(session.panes.order) != 4:
+            raise RuntimeError(f"expected 4 panes, got {session.panes.order}")
+        session.panes.latencies.clear()
+        m = page.mouse
+        for k in range(drags):
+            x, y = 300, 260
+            m.move(x, y)
+            m.down()
+            for j in range(1, 11):
+                m.move(x + (40 if k % 2 else -40) * j / 2, y + 8 * j * (1 if k % 4 < 2 else -1))
+                time.sleep(0.03)
+            m.up()
+        time.sleep(0.5)
+        out = list(session.panes.latencies)
+        page.close()
+        if not out:
+            raise RuntimeError("no camera update reached the panes")
         return out
     finally:
         if server is not None:
@@ -271,6 +336,7 @@ def viewer(*, quick: bool = False) -> list[Result]:
         try:
             small = _switch_times(browser, 2048, switches)
             large = _switch_times(browser, 100_000, switches)
+            orbit = _orbit_latencies(browser, 6 if quick else 20)
             rt = _roundtrips(browser, trips)
         finally:
             browser.close()
@@ -278,4 +344,6 @@ def viewer(*, quick: bool = False) -> list[Result]:
         Result("viewer/switch-2048", "ms", small, target="<= 30 ms p50", extra={"points": 2048, "panes": 3}),
         Result("viewer/switch-100k", "ms", large, target="<= 150 ms p50", extra={"points": 100_000, "panes": 3}),
         Result("viewer/question-roundtrip", "ms", rt, extra={"points": 2048, "panes": 3}),
+        Result("viewer/orbit-to-frames", "ms", orbit, extra={"points": 2048, "panes": 4, "updates": len(orbit),
+                                                             "measured": "camera message arrival -> pane poses queued"}),
     ]

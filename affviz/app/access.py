@@ -16,6 +16,10 @@ The rules (README, "Security"):
   parts pass the limit), so it never accumulates in memory.
 - **Who is connected.** :func:`peer_of` gives the address a tab connected from, so edits can be recorded as typed
   by that connection (the Author field alone can be anything).
+- **The page's address.** viser 1.1's page opens its websocket at the bare path (its client drops the query), so the
+  server cannot read ``?sample=...`` at connect. Each tab's page therefore reports its own address once, with a GET
+  of :data:`PAGE_REPORT_PATH` carrying a per-tab secret (:meth:`AccessGuard.wrap` answers it, after the same
+  Origin / Host / token checks as every request): a foreign page cannot guess the secret.
 
 viser 1.1 serves its page and websocket with ``websockets.asyncio.server.serve(..., process_request=...)`` from
 inside ``viser.infra.WebsockServer`` and offers no hook for it. :func:`start_guarded` therefore replaces
@@ -42,6 +46,7 @@ __all__ = ["AccessGuard", "TOKEN_ENV", "is_loopback", "make_token", "peer_of", "
 TOKEN_ENV = "AFFVIZ_TOKEN"
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 DEFAULT_PORTS = {"http": 80, "ws": 80, "https": 443, "wss": 443}
+PAGE_REPORT_PATH = "/affviz/page"   # ?tab=<per-tab secret>&q=<the page's location.search>
 
 
 def is_loopback(host: str) -> bool:
@@ -120,6 +125,8 @@ class AccessGuard:
             raise ValueError("a server bound beyond loopback needs a token")
         self.token = token
         self._token_bytes = token.encode() if token else b""
+        # on_page_report(tab secret, the page's query string): called on viser's event loop (keep it short).
+        self.on_page_report: Callable[[str, str], None] | None = None
 
     # --- the rules ---------------------------------------------------------------------------------------------
     def cookie_name(self, port: int) -> str:
@@ -199,6 +206,9 @@ class AccessGuard:
                 verdict = Verdict(False, "refused")
             if not verdict.ok:
                 return connection.respond(http.HTTPStatus.FORBIDDEN, f"affviz: {verdict.why}\n")
+            if urlsplit(request.path).path == PAGE_REPORT_PATH:
+                guard._page_report(request.path)
+                return connection.respond(http.HTTPStatus.NO_CONTENT, "")
             response = inner(connection, request) if inner is not None else None
             if response is not None and verdict.set_cookie and guard.token and response.status_code == 200:
                 response.headers["Set-Cookie"] = (f"{guard.cookie_name(port)}={guard.token}; Path=/; HttpOnly; "
@@ -206,6 +216,15 @@ class AccessGuard:
             return response
 
         return process_request
+
+    def _page_report(self, path: str) -> None:
+        if self.on_page_report is None:
+            return
+        try:
+            query = parse_qs(urlsplit(path).query, keep_blank_values=True, max_num_fields=4)
+            self.on_page_report(query.get("tab", [""])[-1], query.get("q", [""])[-1])
+        except Exception:  # noqa: BLE001 — a malformed report is dropped; the page stays as it is
+            pass
 
 
 # --- viser ---------------------------------------------------------------------------------------------------------

@@ -12,9 +12,13 @@ Two layers:
 
 Gestures while editing (all on the ground-truth pane, the left one):
 
-- click: one brush dab at the clicked point (or, after "Fill region (next click)", a bucket fill from it);
+- click: one brush dab at the clicked point (or, after "Fill region (next click)", a region grown from it that stops
+  at creases or the label edge; during "Polygon select", a corner of the polygon);
 - ctrl/cmd-drag: a brush stroke (an invisible hit mesh over the pane receives the drag; one ray per update);
 - shift-drag: box select; then Set / Add / Subtract / Clear, Grow / Shrink.
+
+The brush ring under the pointer is drawn by the page (:mod:`affviz.app.brush_cursor`); hotkeys go through viser's
+command palette (B / X / M brush modes, L polygon, F fill, 9 / 0 brush size, ctrl+Z / ctrl+Y, Enter).
 
 Points are edited in the frame the panes draw them in (the stored points centred and scaled to the unit sphere by
 :func:`affviz.app.panes.normalise`); the values are per point, so nothing needs converting back.
@@ -35,9 +39,11 @@ import numpy as np
 
 from affviz.app.text import clean_name, md_code, md_escape
 from affviz.core.editing import (
-    BRUSH_MODES, FALLOFFS, Camera, EditSession, PointIndex, apply_to_selection, binarize, box_select, brush,
-    fill_region, grow, pick_ray, ray_to_frame, shrink, smooth,
+    BRUSH_MODES, FALLOFFS, REGION_BOUNDS, Camera, EditSession, PointIndex, apply_to_selection, binarize, box_select,
+    brush, depth_visible, fill_region, grow, grow_region, pick_ray, polygon_select, project, ray_to_frame, shrink,
+    smooth,
 )
+from affviz.app.brush_cursor import cursor_html
 from affviz.core.errors import AffvizError, ConflictError, ReadOnlyError
 from affviz.store import Draft, Edit
 
@@ -53,6 +59,10 @@ SELECTION_TINT = np.array([0, 190, 255], dtype=np.float64)   # selected points a
 CURSOR_COLOR = (0, 190, 255)
 
 
+ORIGINAL = "original (as first opened)"
+AUTHOR_KEY = "affviz-author"   # this browser's author name, in its local storage
+
+
 def default_author() -> str:
     try:
         return os.environ.get("AFFVIZ_AUTHOR") or getpass.getuser()
@@ -64,6 +74,13 @@ def _is_loopback(address: str) -> bool:
     from affviz.app.access import is_loopback
 
     return is_loopback(address)
+
+
+def _history_label(e: Edit) -> str:
+    """One History entry: the channel's version and the journal id first, then when, who, how (and the note)."""
+    note = f" · {' '.join(e.note.split())[:48]}" if e.note else ""
+    return (f"v{e.version} · #{e.id} · {datetime.fromtimestamp(e.time):%Y-%m-%d %H:%M:%S} · {e.author or '?'} · "
+            f"{e.tool or '?'}{note}")
 
 
 def _plural(n: int, word: str) -> str:
@@ -92,9 +109,9 @@ class EditController:
         self.affordance: str | None = None
         self.session: EditSession | None = None
         self.index: PointIndex | None = None
-        self.base_version = 0              # the channel's version when editing began (for conflict checks)
+        self.base_version = 0              # journal id of the channel's newest edit when editing began (conflicts)
+        self.base_number = 0               # ... and the channel's own version number (1, 2, 3 ...) it is
         self.selection: np.ndarray | None = None
-        self._tools: list[str] = []        # tools used since the last save (the save's ``tool``)
         self._stroke: str | None = None
         self._saved_depth = 0              # undo depth at the last save ...
         self._off_path = 0                 # ... plus steps that branched away from it (for the "unsaved" count)
@@ -146,18 +163,38 @@ class EditController:
             self.session = EditSession(values)
             self.index = index
             self.base_version = version
+            self.base_number = self._number(version)
             self.selection = None
-            self._tools, self._stroke = [], None
+            self._stroke = None
             self._saved_depth, self._off_path = 0, 0
 
     def _saved(self, sample_id: str, aff: str) -> tuple[int, np.ndarray]:
-        """(version, values) of a channel as saved — by any tab or process, not as some tab last drew it. The version
-        is read first: a save landing in between makes ours conflict; it can never be silently overwritten."""
+        """(version, values) of a channel as saved — by any tab or process, or by a program that rewrote the files
+        (``Dataset.refresh`` journals that), not as some tab last drew it. The version is read after the files are
+        checked and before the values: a save landing in between makes ours conflict; it is never overwritten."""
+        self.ds.refresh([sample_id])
         version = self.ds.label_version(sample_id, aff)
         sample = self.ds.sample(sample_id)
         labels = sample.labels.get(aff)
         values = np.zeros(sample.num_points, np.float32) if labels is None else np.asarray(labels, np.float32)
         return version, values
+
+    def _number(self, edit_id: int) -> int:
+        """The channel's own version number that journal id ``edit_id`` made (0: the original)."""
+        return next((e.version for e in self.ds.channel_history(self.sample_id, self.affordance)
+                     if e.id == edit_id), 0) if edit_id else 0
+
+    @property
+    def tools(self) -> list[str]:
+        """The tools of the unsaved steps that are still in effect (an undone step is not listed; "undo" when the
+        values went back behind the last save)."""
+        with self.lock:
+            if self.session is None:
+                return []
+            kept = list(dict.fromkeys(self.session.history[self._saved_depth:]))
+            if self._off_path or len(self.session.history) < self._saved_depth:
+                kept.append("undo")
+            return kept
 
     def close(self) -> None:
         """Stop editing (unsaved values stay in the drafts table: they are offered back the next time)."""
@@ -175,8 +212,6 @@ class EditController:
         if depth_before < self._saved_depth:       # a new branch behind the save point: the saved state is off it
             self._off_path += self._saved_depth - depth_before
             self._saved_depth = depth_before
-        if tool not in self._tools:
-            self._tools.append(tool)
         self._journal(tool)
         return True
 
@@ -352,11 +387,10 @@ class EditController:
                 return None
             values = s.values.copy()
             edit = self.ds.save_labels(self.sample_id, self.affordance, values, author=self.author or None,
-                                       note=note or None, tool=", ".join(self._tools) or "edit",
+                                       note=note or None, tool=", ".join(self.tools) or "edit",
                                        expected_version=None if overwrite else self.base_version)
             s.mark_saved()
-            self.base_version = edit.id
-            self._tools = []
+            self.base_version, self.base_number = edit.id, edit.version or self._number(edit.id)
             self._saved_depth, self._off_path = len(s.history), 0
             self.ds.discard_draft(self.key, self.sample_id, self.affordance)
             self.last_draft = None
@@ -368,8 +402,9 @@ class EditController:
             if self.session is None:
                 return
             self.base_version, values = self._saved(self.sample_id, self.affordance)
+            self.base_number = self._number(self.base_version)
             self.session = EditSession(values)
-            self._tools, self._stroke = [], None
+            self._stroke = None
             self._saved_depth, self._off_path = 0, 0
             self.ds.discard_draft(self.key, self.sample_id, self.affordance)
             self.last_draft = None
@@ -421,6 +456,7 @@ class EditController:
             depth = len(s.history)
             edit = s.apply(np.asarray(values, s.values.dtype), tool="recover")
             self.base_version = draft.base_version
+            self.base_number = self._number(draft.base_version)
             if edit is not None:
                 self._off_path += max(0, draft.operations - 1)
                 self._changed(edit, "recover", depth_before=depth)
@@ -479,6 +515,10 @@ class EditPanel:
         self.ctl = EditController(self.ds, author=self.attributed(self._typed_author))
         self.enabled = False
         self._fill_armed = False
+        self._poly: list[np.ndarray] | None = None   # polygon select: its corners so far, in the GT pane's frame
+        self._poly_node = None
+        self._cursor_due = False                     # a cursor update is queued (camera messages come in bursts)
+        self._cursor_sent = ""
         self._hit = None
         self._cursor = None
         self._cursor_at: np.ndarray | None = None
@@ -492,6 +532,7 @@ class EditPanel:
         self._quiet = False
         self.serial = _Serial(f"affviz-edit-{self.client.client_id}", self._failed, self._flush)
         self._build_gui()
+        threading.Thread(target=self._load_author, name="affviz-author", daemon=True).start()
         self._autosaver = threading.Thread(target=self._autosave_loop, name="affviz-autosave", daemon=True)
         self._autosaver.start()
 
@@ -534,33 +575,50 @@ class EditPanel:
             self.toggle = gui.add_checkbox("Edit labels", False,
                                            hint="Edit the ground truth of this sample and affordance (left pane)")
             self.status = gui.add_markdown("")
+            # Kept in this browser (its local storage) and shown in the status: every save says who made it.
+            self.author = gui.add_text("Author", self._typed_author,
+                                       hint="kept in this browser; recorded with this tab's address: "
+                                            "'NAME (via ADDRESS, tab N)'")
             self.tools = gui.add_folder("Editing tools", visible=False)
         self.toggle.on_update(lambda _: self._on_toggle())
         with self.tools:
-            gui.add_markdown("Click: dab · ctrl/cmd-drag: stroke · shift-drag: box select")
-            self.author = gui.add_text("Author", self._typed_author,
-                                       hint="recorded with this tab's address: 'NAME (via ADDRESS, tab N)'")
+            gui.add_markdown("Click: dab · ctrl/cmd-drag: stroke · shift-drag: box select  \n"
+                             "Keys: **B** brush · **X** erase · **M** smooth · **L** polygon · **F** fill · "
+                             "**9** / **0** smaller / larger brush · **ctrl+Z** / **ctrl+Y** undo / redo · "
+                             "**Enter** Ground, or close the polygon")
+            # The brush cursor is drawn by the page itself: viser sends no pointer-move events to the server.
+            self.cursor = gui.add_html(cursor_html(None))
             with gui.add_folder("Brush"):
                 self.mode = gui.add_dropdown("Brush mode", BRUSH_MODES, initial_value="set")
                 self.radius = gui.add_slider("Radius (× object size)", 0.01, 0.5, 0.01, 0.08)
                 self.strength = gui.add_slider("Strength", 0.0, 1.0, 0.05, 1.0)
                 self.value = gui.add_slider("Target value", 0.0, 1.0, 0.05, 1.0)
-                self.falloff = gui.add_dropdown("Falloff", FALLOFFS, initial_value="smooth")
-                self.visible_only = gui.add_checkbox("Visible points only", True)
+                # Constant: a single click sets the whole dab (a smooth falloff leaves its outer half faint).
+                self.falloff = gui.add_dropdown("Falloff", FALLOFFS, initial_value="constant")
+                self.visible_only = gui.add_checkbox("Visible points only", True,
+                                                     hint="only the points drawn in front (a depth test)")
             with gui.add_folder("Selection"):
                 self.sel_md = gui.add_markdown("Nothing selected.")
+                self.poly_btn = gui.add_button("Polygon select", icon="polygon",
+                                               hint="click the corners, then 'Close polygon' (or Enter)")
+                self.poly_ops = gui.add_button_group("Polygon", ("Close polygon", "Cancel"), visible=False)
                 self.sel_ops = gui.add_button_group("On selection", ("Set", "Add", "Subtract", "Clear"))
                 self.sel_grow = gui.add_button_group("Selection", ("Grow", "Shrink", "Deselect"))
+            with gui.add_folder("Fill region"):
+                self.fill_bound = gui.add_dropdown("Fill stops at", REGION_BOUNDS, initial_value="creases",
+                                                   hint="creases: where the surface normals turn sharply; label "
+                                                        "edge: where the value crosses the View threshold")
+                self.fill_angle = gui.add_slider("Crease angle (°)", 5.0, 90.0, 5.0, 30.0)
+                self.fill_btn = gui.add_button("Fill region (next click)")
             with gui.add_folder("Whole channel"):
-                self.smooth_btn = gui.add_button("Smooth", hint="Smooth the channel (the selection, if any)")
+                self.smooth_btn = gui.add_button("Smooth", hint="Laplacian smoothing of the channel")
+                self.smooth_sel = gui.add_checkbox("Smooth selection only", False)
                 self.binarize_btn = gui.add_button("Binarise at threshold",
                                                    hint="1 where the value >= the View threshold, else 0")
-                self.fill_btn = gui.add_button("Fill region (next click)")
                 self.copy_from = gui.add_dropdown("Copy from", ("(none)",))
                 self.copy_btn = gui.add_button("Copy from affordance")
                 self.pred_from = gui.add_dropdown("Prediction", ("(no answer yet)",))
                 self.pred_btn = gui.add_button("Start from prediction")
-                self.reset_btn = gui.add_button("Reset to saved")
             self.undo_btn = gui.add_button("Undo", icon="arrow-back-up")
             self.redo_btn = gui.add_button("Redo", icon="arrow-forward-up")
             with gui.add_folder("Save"):
@@ -568,33 +626,67 @@ class EditPanel:
                 self.save_btn = gui.add_button("Save", icon="device-floppy")
                 self.autosave = gui.add_number("Autosave every (s, 0 = off)", 0, min=0, max=3600, step=5)
             with gui.add_folder("History"):
-                self.history = gui.add_dropdown("Journaled edit", ("(no edits)",))
-                self.revert_btn = gui.add_button("Revert to this")
-        self.author.on_update(lambda _: setattr(self.ctl, "author", self.attributed(self.author.value)))
+                # This channel's versions, newest first, down to the original; the buttons say what they do.
+                self.history = gui.add_dropdown("Journaled edit", (ORIGINAL,))
+                self.history_md = gui.add_markdown("")
+                self.restore_btn = gui.add_button("Restore this version", icon="history",
+                                                  hint="the labels as they were after the chosen edit (ds.restore)")
+                self.undo_edit_btn = gui.add_button("Undo this edit", icon="arrow-back-up",
+                                                    hint="the labels as they were just before the chosen edit "
+                                                         "(ds.revert)")
+            with gui.add_folder("Affordances", expand_by_default=False):
+                self.new_aff = gui.add_text("New affordance", "", hint="a name to label samples for (native "
+                                            "affviz datasets keep it in affviz.json)")
+                self.add_aff_btn = gui.add_button("Add affordance", icon="plus")
+        self.author.on_update(lambda _: self._author_typed())
+        self.history.on_update(lambda _: self._describe_choice())
+        self.restore_btn.on_click(self._do(lambda: self._restore(undo=False)))
+        self.undo_edit_btn.on_click(self._do(lambda: self._restore(undo=True)))
+        self.add_aff_btn.on_click(self._do(self._add_affordance, redraw=False))
         self.sel_ops.on_click(lambda ev: self._do(lambda: self._selection_op(ev.target.value))())
         self.sel_grow.on_click(lambda ev: self._do(lambda: self._selection_change(ev.target.value))())
-        self.smooth_btn.on_click(self._do(lambda: self.ctl.smooth()))
+        self.smooth_btn.on_click(self._do(self._smooth))
+        self.poly_btn.on_click(self._do(self._start_polygon, redraw=False))
+        self.poly_ops.on_click(lambda ev: self._do(
+            self._close_polygon if ev.target.value == "Close polygon" else self._cancel_polygon)())
         self.binarize_btn.on_click(self._do(lambda: self.ctl.binarize(float(self.s.threshold.value))))
         self.fill_btn.on_click(self._do(self._arm_fill, redraw=False))
         self.copy_btn.on_click(self._do(self._copy_from))
         self.pred_btn.on_click(self._do(self._from_prediction))
-        self.reset_btn.on_click(self._do(lambda: self.ctl.reset_to_saved()))
         self.undo_btn.on_click(self._do(lambda: self.ctl.undo()))
         self.redo_btn.on_click(self._do(lambda: self.ctl.redo()))
         self.save_btn.on_click(self._do(lambda: self.save()))
-        self.revert_btn.on_click(self._do(self._revert))
-        for h in (self.radius,):
-            h.on_update(lambda _: self._do(self._move_cursor, redraw=False)())
+        for h in (self.radius, self.s.point_size):
+            h.on_update(lambda _: self._do(self._update_cursor, redraw=False)())
+        # Far from Save, and it asks first: it throws away every unsaved edit.
+        with self.tools, gui.add_folder("Start over"):
+            self.reset_btn = gui.add_button("Reset to saved", icon="restore", color="red",
+                                            hint="drop every unsaved edit (asks first)")
+        self.reset_btn.on_click(self._do(self._ask_reset, redraw=False))
         self._commands = []
-        try:  # viser 1.1's command palette: ctrl/cmd+Z undo, ctrl/cmd+Y and ctrl/cmd+shift+Z redo
-            for label, key, mod, fn in (("Undo edit", "Z", "cmd/ctrl", self.ctl.undo),
-                                        ("Redo edit", "Y", "cmd/ctrl", self.ctl.redo),
-                                        ("Redo edit (shift)", "Z", "cmd/ctrl+shift", self.ctl.redo)):
+        # Hotkeys (viser 1.1's command palette; the page ignores them while a text field has the focus). viser has
+        # no "[" / "]" keys: 9 / 0, the digit keys above them, resize the brush. E and S would also move viser's
+        # camera (W A S D Q E fly it), so erase is X and smooth is M (mean).
+        tools = (("Brush (set)", "B", None, lambda: self._set_mode("set")),
+                 ("Erase brush", "X", None, lambda: self._set_mode("erase")),
+                 ("Smooth brush", "M", None, lambda: self._set_mode("smooth")),
+                 ("Polygon select", "L", None, self._start_polygon),
+                 ("Fill region (next click)", "F", None, self._arm_fill),
+                 ("Smaller brush", "9", None, lambda: self._resize(1 / 1.25)),
+                 ("Larger brush", "0", None, lambda: self._resize(1.25)),
+                 ("Undo edit", "Z", "cmd/ctrl", self.ctl.undo),
+                 ("Redo edit", "Y", "cmd/ctrl", self.ctl.redo),
+                 ("Redo edit (shift)", "Z", "cmd/ctrl+shift", self.ctl.redo))
+        try:
+            for label, key, mod, fn in tools:
                 c = gui.add_command(label, hotkey=key, modifier=mod, disabled=True)
                 c.on_trigger(self._command(fn))
                 self._commands.append(c)
+            # Enter is always on: it closes an open polygon, else it grounds (the Ask folder's button).
+            gui.add_command("Ground / close the polygon", hotkey="enter").on_trigger(lambda _e: self._enter())
         except Exception:  # noqa: BLE001 — no command palette: the buttons remain
             self._commands = []
+        self.client.camera.on_update(lambda _cam: self._camera_moved())
 
     def _command(self, fn):
         def cb(_event=None):
@@ -669,6 +761,8 @@ class EditPanel:
         self.ctl.close()
         self.enabled = False
         self._fill_armed = False
+        self._cancel_polygon()
+        self._update_cursor()
         self._unregister_pointer()
         self._remove_scene_nodes()
         self._set_toggle(False)
@@ -690,12 +784,17 @@ class EditPanel:
         self._shown = shown
         self._cursor_at = None
         self._fill_armed = False
+        self._cancel_polygon()
         self._add_hit_mesh()
 
     # --- the scene: hit mesh, cursor -----------------------------------------------------------------------
     def _gt_offset(self) -> np.ndarray:
-        order = self.s.panes.order
-        return self.s.panes.offset(order.index("gt") if "gt" in order else 0)
+        return self.s.panes.object_pose("gt")[0]
+
+    def _gt_node(self, leaf: str) -> str:
+        """A scene name under the ground-truth pane's object frame: the node follows the pane as it moves with the
+        camera, in the object's shown coordinates (no pose of its own)."""
+        return f"{self.s.panes.object_node('gt')}/{leaf}"
 
     def _hit_geometry(self) -> tuple[np.ndarray, np.ndarray]:
         """Vertices and faces, in the displayed frame, of what receives ctrl-drags: the sample's mesh if it has one,
@@ -737,8 +836,8 @@ class EditPanel:
             self._hit = None
         verts, faces = self._hit_geometry()
         self._hit = self.client.scene.add_mesh_simple(
-            "/edit/hit", verts, faces, color=(255, 255, 255), opacity=0.0, side="double", cast_shadow=False,
-            receive_shadow=False, position=tuple(self._gt_offset()))
+            self._gt_node("edit_hit"), verts, faces, color=(255, 255, 255), opacity=0.0, side="double",
+            cast_shadow=False, receive_shadow=False)
 
         async def on_drag(event) -> None:  # async: strictly ordered; the work is queued to the editor's thread
             self.serial.submit(lambda: self._drag(event))
@@ -772,9 +871,8 @@ class EditPanel:
         segs = np.stack([ring[:-1], ring[1:]], axis=1).astype(np.float32)
         if self._cursor is not None:
             self._cursor.remove()
-        self._cursor = self.client.scene.add_line_segments("/edit/cursor", segs, CURSOR_COLOR, thickness=2.5,
-                                                           thickness_units="screen",
-                                                           position=tuple(self._gt_offset()))
+        self._cursor = self.client.scene.add_line_segments(self._gt_node("edit_cursor"), segs, CURSOR_COLOR,
+                                                           thickness=2.5, thickness_units="screen")
 
     # --- pointer events ------------------------------------------------------------------------------------
     def _register_pointer(self) -> None:
@@ -802,24 +900,49 @@ class EditPanel:
                 pass
         self._callbacks = []
 
+    def _gt_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, wxyz) of the ground-truth pane's object frame in the world: the panes' own pose when they
+        give one (each pane may turn with the camera), else the pane's offset."""
+        pose = getattr(self.s.panes, "object_pose", None)
+        if pose is not None:
+            return pose("gt")
+        return np.asarray(self._gt_offset(), dtype=np.float64), np.array([1.0, 0.0, 0.0, 0.0])
+
     def _camera(self) -> Camera | None:
         """The tab's camera in the ground-truth pane's frame."""
         try:
-            return Camera.from_viser(self.client.camera).relative_to(self._gt_offset())
+            return Camera.from_viser(self.client.camera).relative_to(*self._gt_pose())
         except Exception:  # noqa: BLE001 — no camera message yet
             return None
 
-    def _pick(self, origin, direction) -> int | None:
-        o, d = ray_to_frame(origin, direction, position=self._gt_offset())
+    def _gt_ray(self, origin, direction) -> tuple[np.ndarray, np.ndarray]:
+        """A world ray (a click's) in the ground-truth pane's frame (the frame the edited points are in)."""
+        position, wxyz = self._gt_pose()
+        return ray_to_frame(origin, direction, position=position, wxyz=wxyz)
+
+    def _pick(self, origin, direction, mask: np.ndarray | None = None) -> int | None:
+        """The point a click ray hits. Among the points drawn in front when a ``mask`` of them is given: through a
+        gap between a sparse scan's front points the ray would otherwise reach the back, and paint there."""
+        o, d = self._gt_ray(origin, direction)
         tol = max(0.75 * float(self.s.point_size.value), 1.5 * self.ctl.index.spacing)
-        return self.ctl.pick(o, d, tolerance=tol)
+        if mask is None:
+            return self.ctl.pick(o, d, tolerance=tol)
+        return pick_ray(self.ctl.index, o, d, tolerance=2 * tol, mask=mask)
 
     def _brush_kwargs(self) -> dict:
         return dict(radius=float(self.radius.value), strength=float(self.strength.value),
                     value=float(self.value.value), falloff=self.falloff.value, mode=self.mode.value)
 
     def _mask(self) -> np.ndarray | None:
-        return self.ctl.visible(self._camera()) if self.visible_only.value else None
+        """With "Visible points only": the points drawn in front (a depth test at the drawn point size), so a dab
+        paints the whole patch under the brush; None when off or before the first camera message."""
+        cam = self._camera()
+        if not self.visible_only.value or cam is None:
+            return None
+        # The sampled surface counts as closed: a random sampling leaves gaps of a few spacings between its drawn
+        # points, and the object's back must not show through them.
+        splat = max(float(self.s.point_size.value), 4.0 * self.ctl.index.spacing)
+        return depth_visible(self.ctl.index, cam, splat=splat)
 
     def _live(self) -> bool:
         """Editing, and the panes still show the edited channel."""
@@ -829,16 +952,20 @@ class EditPanel:
     def _click(self, event) -> None:
         if not self._live():
             return
-        i = self._pick(event.ray_origin, event.ray_direction)
+        if self._poly is not None:          # polygon select: every click (on the object or not) is a corner
+            self._add_corner(event.ray_origin, event.ray_direction)
+            return
+        mask = self._mask()
+        i = self._pick(event.ray_origin, event.ray_direction, mask)
         if i is None:
             return
-        self._cursor_at = self.ctl.index.points[i].copy()
+        # (no ring is left at the dab: the page's own cursor follows the pointer instead)
         if self._fill_armed:
             self._fill_armed = False
             self.fill_btn.label = "Fill region (next click)"
-            self.ctl.fill(i, threshold=float(self.s.threshold.value), value=float(self.value.value))
+            self._fill(i)
         else:
-            self.ctl.dab(i, mask=self._mask(), **self._brush_kwargs())
+            self.ctl.dab(i, mask=mask, **self._brush_kwargs())
         self._last_op = time.monotonic()
         self._pending_full = True
 
@@ -866,7 +993,7 @@ class EditPanel:
     def _stroke_to(self, screen_pos) -> None:
         cam = getattr(self, "_drag_camera", None) or Camera.from_viser(self.client.camera)
         o, d = cam.ray(screen_pos)
-        i = self._pick(o, d)
+        i = self._pick(o, d, self._drag_mask)
         if i is None:
             return
         p = self.ctl.index.points[i]
@@ -880,7 +1007,6 @@ class EditPanel:
                 self.ctl.dab(last + t * (p - last), mask=self._drag_mask, **kw)
         self.ctl.dab(i, mask=self._drag_mask, **kw)
         self._drag_last = p.copy()
-        self._cursor_at = p.copy()
         self._pending_fast = True
 
     def _rect(self, event) -> None:
@@ -889,11 +1015,15 @@ class EditPanel:
         cam = self._camera()
         if cam is None:
             return
-        n = self.ctl.select_box(event.screen_min, event.screen_max, camera=cam,
-                                visible_only=bool(self.visible_only.value))
-        self._pending_full = True
-        if n == 0:
+        sel = box_select(self.ctl.index, event.screen_min, event.screen_max, camera=cam, mask=self._mask())
+        self._set_selection(sel)
+        if not sel.any():
             self.s.notify("Nothing selected", "No point of the ground-truth pane lies in that box.")
+
+    def _set_selection(self, sel: np.ndarray) -> None:
+        with self.ctl.lock:
+            self.ctl.selection = sel if sel.any() else None
+        self._pending_full = True
 
     # --- buttons -------------------------------------------------------------------------------------------
     def _selection_op(self, which: str) -> None:
@@ -909,8 +1039,149 @@ class EditPanel:
 
     def _arm_fill(self) -> None:
         self.ctl._require()
+        self._cancel_polygon()
         self._fill_armed = not self._fill_armed
         self.fill_btn.label = "Click a point to fill its region…" if self._fill_armed else "Fill region (next click)"
+        self._update_status()
+        self._update_cursor()
+
+    def _fill(self, seed: int) -> None:
+        """Region growing from the clicked point, stopped where "Fill stops at" says; the region gets the Target
+        value as one undoable step."""
+        ctl, bound = self.ctl, self.fill_bound.value
+        with ctl.lock:
+            region = grow_region(ctl.index, seed, bound=bound, max_angle=float(self.fill_angle.value),
+                                 values=ctl.values, threshold=float(self.s.threshold.value))
+            new, _ = apply_to_selection(ctl.values, region, mode="set", value=float(self.value.value))
+            ctl.set_values(new, "fill", note=f"stops at {bound}")
+
+    def _smooth(self) -> None:
+        ctl = self.ctl
+        with ctl.lock:
+            ctl._require()
+            mask = None
+            if self.smooth_sel.value:
+                if ctl.selection is None:
+                    raise AffvizError("'Smooth selection only' is on but nothing is selected: shift-drag a box or "
+                                      "use Polygon select first")
+                mask = ctl.selection
+            new = smooth(ctl.values, ctl.index, iterations=1, alpha=0.5, mask=mask)
+            ctl.set_values(new, "smooth-selection" if mask is not None else "smooth")
+
+    # --- polygon select: viser has no lasso, so the corners are clicked one by one ----------------------------
+    def _start_polygon(self) -> None:
+        self.ctl._require()
+        self._fill_armed = False
+        self.fill_btn.label = "Fill region (next click)"
+        self._poly = []
+        self.poly_ops.visible = True
+        self.poly_btn.label = "Polygon: click the corners…"
+        self._draw_polygon()
+        self._update_status()
+        self._update_cursor()
+
+    def _add_corner(self, origin, direction) -> None:
+        """A corner where the click ray passes the GT object's centre depth (so the outline is drawn on it)."""
+        o, d = self._gt_ray(origin, direction)
+        d = d / np.linalg.norm(d)
+        t = float((self.ctl.index.center - o) @ d)
+        self._poly.append(o + max(t, 1e-3) * d)
+        self._draw_polygon()
+
+    def _close_polygon(self) -> None:
+        corners, cam = self._poly, self._camera()
+        if corners is None:
+            return
+        self._cancel_polygon()
+        if len(corners) < 3:
+            raise AffvizError(f"a polygon needs at least 3 corners, got {len(corners)}: click around the region "
+                              "on the ground-truth pane")
+        if cam is None:
+            return
+        uv, _ = project(np.array(corners), cam)
+        sel = polygon_select(self.ctl.index, uv, camera=cam, mask=self._mask())
+        self._set_selection(sel)
+        if not sel.any():
+            self.s.notify("Nothing selected", "No visible point of the ground-truth pane lies in that polygon.")
+
+    def _cancel_polygon(self) -> None:
+        self._poly = None
+        if self._poly_node is not None:
+            try:
+                self._poly_node.remove()
+            except Exception:  # noqa: BLE001 — gone with the client
+                pass
+            self._poly_node = None
+        self.poly_ops.visible = False
+        self.poly_btn.label = "Polygon select"
+
+    def _draw_polygon(self) -> None:
+        corners = self._poly or []
+        if self._poly_node is not None:
+            self._poly_node.remove()
+            self._poly_node = None
+        if not corners:
+            return
+        pts = np.array(corners, dtype=np.float32)
+        ends = np.roll(pts, -1, axis=0) if len(pts) > 2 else pts[[min(1, len(pts) - 1)]]
+        segs = np.stack([pts[:len(ends)], ends], axis=1)
+        if len(pts) == 1:  # one corner: a small cross
+            e = 0.02 * self.ctl.index.size
+            segs = np.array([[pts[0] - [e, 0, 0], pts[0] + [e, 0, 0]], [pts[0] - [0, 0, e], pts[0] + [0, 0, e]],
+                             [pts[0] - [0, e, 0], pts[0] + [0, e, 0]]], dtype=np.float32)
+        position, wxyz = self._gt_pose()
+        self._poly_node = self.client.scene.add_line_segments(
+            "/edit/polygon", segs, CURSOR_COLOR, thickness=2.0, thickness_units="screen",
+            position=tuple(position), wxyz=tuple(wxyz))
+
+    # --- hotkeys -------------------------------------------------------------------------------------------
+    def _set_mode(self, mode: str) -> None:
+        self._cancel_polygon()
+        self._fill_armed = False
+        self.fill_btn.label = "Fill region (next click)"
+        self.mode.value = mode
+        self._update_cursor()
+
+    def _resize(self, factor: float) -> None:
+        r = float(np.clip(round(float(self.radius.value) * factor, 2), 0.01, 0.5))
+        if r == float(self.radius.value):
+            r = float(np.clip(r + (0.01 if factor > 1 else -0.01), 0.01, 0.5))
+        self.radius.value = r
+        self._update_cursor()
+
+    def _enter(self) -> None:
+        """Enter: close an open polygon (editing), else ground — as the Ask folder's button."""
+        if self.enabled and self._poly is not None:
+            self._do(self._close_polygon)()
+        else:
+            self.s.guarded(lambda: self.s.ground(explicit=True))()
+
+    # --- the brush cursor ----------------------------------------------------------------------------------
+    def _camera_moved(self) -> None:
+        if self.enabled and not self._cursor_due:
+            self._cursor_due = True
+            self.serial.submit(self._update_cursor)
+
+    def _update_cursor(self) -> None:
+        """Tell the page where the GT pane is on screen and how large the brush is there; the page draws the ring
+        under the pointer (viser sends the server no pointer-move events)."""
+        self._cursor_due = False
+        spec = None
+        cam = self._camera() if self.enabled and self.ctl.index is not None else None
+        brushing = self._poly is None and not self._fill_armed
+        if cam is not None and brushing:
+            uv, depth = project(self.ctl.index, cam)
+            ok = depth > 0
+            if ok.any():
+                lo, hi = np.nanmin(uv[ok], axis=0), np.nanmax(uv[ok], axis=0)
+                z = float(np.median(depth[ok]))
+                r = float(self.radius.value) * self.ctl.index.size
+                # The brush's radius as a fraction of the canvas height, at the object's median depth.
+                spec = dict(box=(*lo, *hi), radius=r / (2 * z * np.tan(cam.fov / 2)))
+        html = cursor_html(spec)
+        if html != self._cursor_sent:
+            self._cursor_sent = html
+            self.cursor.content = html
 
     def _copy_from(self) -> None:
         aff = self.copy_from.value
@@ -925,6 +1196,18 @@ class EditPanel:
         if a is None:
             raise AffvizError("no model has answered for this sample yet: ask (Ground) first")
         self.ctl.set_values(a.values, f"prediction:{name}", note=a.query)
+
+    def _ask_reset(self) -> None:
+        ctl = self.ctl
+        ctl._require()
+        if not ctl.dirty:
+            self.s.notify("Nothing to reset", "These labels have no unsaved edits.")
+            return
+        self._open_modal(
+            "Reset to saved?",
+            f"This drops **{_plural(ctl.unsaved, 'unsaved change')}** to the **{md_escape(ctl.affordance)}** labels "
+            f"of {md_code(ctl.sample_id)} (Undo brings them back while this tab stays open).",
+            [("Reset", lambda: ctl.reset_to_saved()), ("Cancel", None)])
 
     # --- saving --------------------------------------------------------------------------------------------
     def save(self, *, overwrite: bool = False, then: Callable[[], None] | None = None, auto: bool = False) -> bool:
@@ -948,9 +1231,9 @@ class EditPanel:
             return True
         self.note.value = ""
         sid, aff = ctl.sample_id, ctl.affordance
-        self._after_write(sid, aff, f"saved as version {edit.id}")
+        self._after_write(sid, aff, f"saved as version {edit.version} (edit #{edit.id})")
         if not auto:
-            self.s.notify("Saved", f"{aff} of {sid}: version {edit.id}"
+            self.s.notify("Saved", f"{aff} of {sid}: version {edit.version} (edit #{edit.id})"
                                    f"{' (autosave)' if auto else ''}")
         if then is not None:
             then()
@@ -960,14 +1243,19 @@ class EditPanel:
         """After this tab wrote a channel: refresh this tab's sample and tell every other tab showing it."""
         if self.s.sample is not None and self.s.sample.id == sid:
             self.s.sample = self.ds.sample(sid)
+        if hasattr(self.app, "labels_changed"):
+            self.app.labels_changed()     # which samples are labelled for what may have changed
         self._refresh_lists()
         self._pending_full = True
         who = self.ctl.author or "another tab"
         for other in list(getattr(self.app, "sessions", {}).values()):
-            if other is self.s or getattr(other, "editor", None) is None:
+            if getattr(other, "editor", None) is None:
                 continue
             try:
-                other.editor.on_saved_elsewhere(sid, aff, f"{who} {what}")
+                if other is not self.s:
+                    other.editor.on_saved_elsewhere(sid, aff, f"{who} {what}")
+                else:
+                    other.refresh_affordances()
             except Exception as exc:  # noqa: BLE001 — one broken tab must not stop the others
                 print(f"affviz: could not refresh a tab after a save: {exc}")
 
@@ -975,6 +1263,8 @@ class EditPanel:
         """Another tab saved (sid, aff): show the new ground truth here (keeping unsaved edits of that channel)."""
         def job():
             s = self.s
+            if hasattr(s, "refresh_affordances"):
+                s.refresh_affordances()     # the list of samples labelled for the shown affordance
             if s.sample is None or s.sample.id != sid:
                 return
             s.sample = self.ds.sample(sid)
@@ -991,8 +1281,12 @@ class EditPanel:
 
     def _ask_conflict(self, then: Callable[[], None] | None) -> None:
         sid, aff = self.ctl.sample_id, self.ctl.affordance
-        latest = self.ds.label_version(sid, aff)
-        by = next((e.author for e in reversed(self.ds.history(sid)) if e.id == latest), None)
+        edits = self.ds.channel_history(sid, aff)
+        latest = edits[-1] if edits else None
+        by = latest.author if latest is not None else None
+        theirs = f"version {latest.version}, edit #{latest.id}" if latest is not None else "version 0"
+        mine = (f"version {self.ctl.base_number}, edit #{self.ctl.base_version}" if self.ctl.base_version else
+                "version 0, the original")
 
         def reload():
             self.s.sample = self.ds.sample(sid)
@@ -1004,7 +1298,7 @@ class EditPanel:
         self._open_modal(
             "Saved by someone else",
             f"The **{md_escape(aff)}** labels of {md_code(sid)} were saved{f' by **{md_escape(by)}**' if by else ''} "
-            f"(version {latest}) after you began editing (version {self.ctl.base_version}). Nothing was written.\n\n"
+            f"({theirs}) after you began editing ({mine}). Nothing was written.\n\n"
             "**Reload** shows their "
             "version and drops your unsaved edits; **Overwrite** saves yours over it.",
             [("Reload", reload), ("Overwrite", lambda: self.save(overwrite=True, then=then)), ("Cancel", None)])
@@ -1112,8 +1406,6 @@ class EditPanel:
         if self.enabled:
             try:
                 self._open_current()
-                if self._hit is not None:
-                    self._hit.position = tuple(self._gt_offset())
             except AffvizError as exc:
                 self.disable()
                 s.notify("Editing stopped", str(exc), error=True)
@@ -1170,6 +1462,7 @@ class EditPanel:
             self.s.redraw()
             self._update_status()
             self._move_cursor()
+            self._update_cursor()
         elif self._pending_fast:
             self._pending_fast = False
             self._recolour_gt()
@@ -1193,9 +1486,11 @@ class EditPanel:
                                    (f"Unsaved drafts in this dataset: {', '.join(drafts)}" if drafts else ""))
             return
         n = ctl.unsaved
+        version = (f"version {ctl.base_number} (edit #{ctl.base_version})" if ctl.base_version else
+                   "version 0 (the original)")
         parts = [f"Editing **{md_escape(ctl.affordance)}** of {md_code(ctl.sample_id)} · "
                  + (f"**{_plural(n, 'unsaved change')}**" if n else "all saved")
-                 + f" · version {ctl.base_version}"]
+                 + f" · {version} · as **{md_escape(ctl.author or '?')}**"]
         if self._fill_armed:
             parts.append("Click a point of the left pane to fill its region.")
         if ctl.last_draft is not None:
@@ -1224,36 +1519,115 @@ class EditPanel:
         preds = tuple(s.answers) or ("(no answer yet)",)
         if tuple(self.pred_from.options) != preds:
             self.pred_from.options = preds
-        edits = list(reversed(self.ds.history(s.sample.id)))
-        self._history = edits
-        opts = tuple(f"#{e.id} · {datetime.fromtimestamp(e.time):%Y-%m-%d %H:%M} · {e.affordance} · "
-                     f"{e.author or '?'} · {e.tool or '?'}" for e in edits) or ("(no edits)",)
+        try:
+            edits = list(reversed(self.ds.channel_history(s.sample.id, s.aff.value)))
+        except AffvizError:   # an affordance this dataset cannot store: no history
+            edits = []
+        self._history = {_history_label(e): e for e in edits}
+        self._history_of = (s.sample.id, s.aff.value, edits[0].id if edits else 0)
+        opts = (*self._history, ORIGINAL)
         if tuple(self.history.options) != opts:
             self.history.options = opts
             self.history.value = opts[0]  # the newest
+        self._describe_choice()
         self._update_status()
+
+    def _describe_choice(self) -> None:
+        """Say, under the History list, what the chosen entry is and what each button would do with it."""
+        e = getattr(self, "_history", {}).get(self.history.value)
+        if e is None:
+            self.history_md.content = ("**Original**: the labels as first opened, before any journaled edit. "
+                                       "*Restore this version* brings them back as a new edit "
+                                       "(`ds.restore_original(sample, affordance)`).")
+            self.undo_edit_btn.disabled = True
+            return
+        note = f"  \nNote: {md_escape(e.note)}" if e.note else ""
+        self.history_md.content = (
+            f"**Version {e.version}** (edit #{e.id}, {md_escape(e.tool or '?')}, {md_escape(e.status)}) by "
+            f"**{md_escape(e.author or '?')}**{note}  \n*Restore this version*: restore the state after edit "
+            f"#{e.id} (`ds.restore({e.id})`). *Undo this edit*: undo edit #{e.id}, back to the state before it, "
+            f"version {e.version - 1} (`ds.revert({e.id})`). Either is a new edit; nothing is deleted.")
+        self.undo_edit_btn.disabled = False
+
+    def _restore(self, *, undo: bool) -> None:
+        """*Restore this version* / *Undo this edit* of the chosen History entry (the same as ``ds.restore`` /
+        ``ds.revert``), refused if the channel was saved since the list was drawn."""
+        if self.app.read_only:
+            raise ReadOnlyError("this server was started with --read-only")
+        sid, aff, latest = getattr(self, "_history_of", (None, None, 0))
+        if sid is None:
+            raise AffvizError("choose an entry in the History list first")
+        if self.ctl.editing(sid, aff) and self.ctl.dirty:
+            raise AffvizError("these labels have unsaved edits: save or discard them first")
+        e = self._history.get(self.history.value)
+        author = self.ctl.author or None
+        try:
+            if e is None:
+                if undo:
+                    raise AffvizError("the original is not an edit: there is nothing to undo")
+                new = self.ds.restore_original(sid, aff, author=author, expected_version=latest)
+                what = "restored the original (as first opened)"
+            elif undo:
+                new = self.ds.revert(e.id, author=author, expected_version=latest)
+                what = f"undid edit #{e.id} (back to the state before it)"
+            else:
+                new = self.ds.restore(e.id, author=author, expected_version=latest)
+                what = f"restored the state after edit #{e.id}"
+        except ConflictError:
+            self._refresh_lists()
+            raise AffvizError("these labels were saved by someone else since the History list was shown; it is "
+                              "up to date now: choose again") from None
+        if self.ctl.editing(sid, aff):
+            self.ctl.reload(self.ds.sample(sid))
+        self._after_write(sid, aff, f"{what}: version {new.version} (edit #{new.id})")
+        self.s.notify("Restored" if not undo else "Undone",
+                      f"{aff} of {sid}: {what}, as version {new.version} (edit #{new.id}).")
+
+    # --- author and vocabulary -------------------------------------------------------------------------------
+    def _author_typed(self) -> None:
+        self.ctl.author = self.attributed(self.author.value)
+        try:
+            self.client.local_storage.set_item(AUTHOR_KEY, clean_name(self.author.value))
+        except Exception:  # noqa: BLE001 — the tab is gone
+            pass
+        self.serial.submit(self._update_status)
+
+    def _load_author(self) -> None:
+        """This browser's author name from its local storage (set by an earlier tab), into the Author field."""
+        try:
+            name = clean_name(self.client.local_storage.get_item(AUTHOR_KEY, timeout=15.0) or "")
+        except Exception:  # noqa: BLE001 — no storage (blocked, or the tab closed): the default stays
+            return
+        if name:
+            self.author.value = name      # (its update callback records it, as a typed name)
+            self.ctl.author = self.attributed(name)
+            self.serial.submit(self._update_status)
+
+    def _add_affordance(self) -> None:
+        if self.app.read_only:
+            raise ReadOnlyError("this server was started with --read-only")
+        text = self.new_aff.value.strip()
+        if not text:
+            raise AffvizError("type the new affordance's name first (e.g. 'hang')")
+        name = self.ds.add_affordance(text)    # refused, with the reason, for formats with a fixed list
+        known = name in self.app.affordances
+        if not known:
+            self.app.affordances.append(name)
+        for other in list(getattr(self.app, "sessions", {}).values()):
+            try:
+                other.refresh_affordances()
+            except Exception as exc:  # noqa: BLE001 — one broken tab must not stop the others
+                print(f"affviz: could not refresh a tab's affordances: {exc}")
+        self.new_aff.value = ""
+        self.s.notify("Affordance added" if not known else "Affordance known",
+                      f"{name!r} is {'now' if not known else 'already'} in the list (Browse → Affordance): choose "
+                      "it to label this sample for it.")
 
     def predictions_changed(self) -> None:
         """A model answered: the "Prediction" dropdown follows the session's answers."""
         preds = tuple(self.s.answers) or ("(no answer yet)",)
         if tuple(self.pred_from.options) != preds:
             self.pred_from.options = preds
-
-    def _revert(self) -> None:
-        label = self.history.value
-        edit = next((e for e in getattr(self, "_history", []) if label.startswith(f"#{e.id} ")), None)
-        if edit is None:
-            raise AffvizError("choose an edit in the History list first")
-        if self.ctl.editing(edit.sample_id, edit.affordance) and self.ctl.dirty:
-            raise AffvizError("these labels have unsaved edits: save or discard them before reverting")
-        if self.app.read_only:
-            raise ReadOnlyError("this server was started with --read-only")
-        new = self.ds.revert(edit.id, to="after", author=self.ctl.author or None)
-        if self.ctl.editing(edit.sample_id, edit.affordance):
-            self.ctl.reload(self.ds.sample(edit.sample_id))
-        self._after_write(edit.sample_id, edit.affordance, f"reverted to #{edit.id} (version {new.id})")
-        self.s.notify("Reverted", f"{edit.affordance} of {edit.sample_id} is as after edit #{edit.id} "
-                                  f"(version {new.id}).")
 
     # --- autosave and shutdown ------------------------------------------------------------------------------
     def _autosave_loop(self) -> None:

@@ -7,6 +7,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from affviz.app.tables import DatasetTables
 from affviz.core.errors import AffvizError
 from affviz.core.sample import InteractionImage, Sample, Task
 from affviz.formats import Dataset, open_dataset
+from affviz.formats.dataset import OUTSIDE
 from affviz.paths import DEMO_DATASET
 
 DEFAULT_MODELS = ("default-text", "default-image")
@@ -179,6 +181,22 @@ class App:
         self._tasks_by_pair: dict[tuple[str, str], list[Task]] | None = None
         self._adding: set[str] = set()
         self.sessions: dict[int, "Session"] = {}  # the open tabs (start_server fills it): a save refreshes the others
+        self._page_reports: dict[str, Callable[[str], None]] = {}   # tab secret -> what reads its page's address
+
+    def expect_page_report(self, on_report: Callable[[str], None]) -> str:
+        """A secret for one tab's page to report its address with (see :mod:`affviz.app.urlstate`); ``on_report``
+        gets the page's query string, once, on viser's event loop."""
+        tab = access.make_token()
+        self._page_reports[tab] = on_report
+        return tab
+
+    def forget_page_report(self, tab: str) -> None:
+        self._page_reports.pop(tab, None)
+
+    def page_report(self, tab: str, query: str) -> None:
+        on_report = self._page_reports.pop(tab, None)   # once: a replayed report is ignored
+        if on_report is not None:
+            on_report(query)
 
     def _keep(self, slot: ModelSlot) -> None:
         """Add a model under its label, made unique (a second "pointrefer" becomes "pointrefer#2")."""
@@ -200,6 +218,15 @@ class App:
                 index.setdefault(t.affordance, set()).add(t.sample_id)
             self._task_index = index
         return self._task_index
+
+    def labels_changed(self) -> None:
+        """A save changed which samples are labelled for what: the task index is rebuilt when next asked."""
+        self._task_index = None
+        self._tasks_by_pair = None
+
+    def labelled_for(self, affordance: str) -> bool:
+        """Whether any sample is labelled for ``affordance`` (so "Only samples labelled for it" lists some)."""
+        return bool(self._samples_by_affordance().get(affordance))
 
     def task_for(self, sample_id: str, affordance: str, *, question: str | None = None,
                  image: InteractionImage | None = None) -> Task | None:
@@ -255,22 +282,40 @@ class App:
         threading.Thread(target=load, name="affviz-add-model", daemon=True).start()
 
     def follow_journal(self, *, every: float = 1.0) -> None:
-        """Show saves made by other processes sharing the dataset (another ``affviz serve``, a script): a daemon
-        thread polls the journal (one indexed query a second) and tells the tabs showing a changed channel, as a save
-        in this process does. Their saves then conflict with edits begun before, instead of overwriting them."""
+        """Show saves made by other processes sharing the dataset (another ``affviz serve``, a script) and changes
+        another program made to the files of the samples on screen: a daemon thread checks those files (their size
+        and time, ``Dataset.refresh``, which journals what changed) and polls the journal (one indexed query a
+        second), and tells the tabs showing a changed channel, as a save in this process does. Their saves then
+        conflict with edits begun before, instead of overwriting them."""
         def run() -> None:
             seen = self.dataset.journal_version()
             while True:
                 time.sleep(every)
                 try:
+                    shown = {s.sample.id for s in list(self.sessions.values())
+                             if getattr(s, "sample", None) is not None}
+                    rewritten = self.dataset.refresh(sorted(shown)) if shown else []
                     now = self.dataset.journal_version()
                     if now == seen:
+                        # Files changed where no journal records it (nothing was ever edited here): redraw.
+                        for session in list(self.sessions.values()):
+                            if getattr(session, "sample", None) is not None and session.sample.id in rewritten:
+                                self.labels_changed()
+                                session.editor.on_saved_elsewhere(session.sample.id, session.aff.value,
+                                                                  "the files were changed on disk by another "
+                                                                  "program")
                         continue
                     edits = self.dataset.edits_since(seen, others_only=True)
                     seen = now
                     changed = {(e.sample_id, e.affordance): e for e in edits}
+                    if changed:
+                        self.labels_changed()
                     for (sid, aff), e in changed.items():
-                        what = f"{e.author or 'someone'} saved version {e.id} from another process"
+                        n = self.dataset.channel_version(sid, aff)
+                        what = (f"the files were changed on disk by another program: version {n} (journal version "
+                                f"{e.id})" if e.tool == OUTSIDE else
+                                f"{e.author or 'someone'} saved version {n} (journal version {e.id}) from another "
+                                "process")
                         for session in list(self.sessions.values()):
                             editor = getattr(session, "editor", None)
                             if editor is not None:
@@ -309,8 +354,9 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
     if token is None and not access.is_loopback(host):
         token = access.make_token()
     app.token = token
-    server = access.start_guarded(access.AccessGuard(host, token), host=host, port=port, label="affviz",
-                                  verbose=False)
+    guard = access.AccessGuard(host, token)
+    guard.on_page_report = app.page_report   # each tab's page tells its address (the websocket does not carry it)
+    server = access.start_guarded(guard, host=host, port=port, label="affviz", verbose=False)
     app.server = server
     server.gui.configure_theme(show_share_button=False, control_width="large")
     server.scene.configure_environment_map(None)

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import io
+import sys
+import textwrap
 import threading
 import time
 import zipfile
@@ -29,6 +31,16 @@ ALL = "(all)"
 MAX_UPLOAD = 20 * 1024 * 1024
 UPLOADED = "(uploaded image)"
 FROM_TEXT = "(folder or module:factory below)"
+# Enter in the Question box presses Ground. viser's hotkeys skip text fields, and a form's submit could overtake the
+# field's last keystroke (the panel keeps only the newest pending message), so a page script clicks the button once
+# the field's value has gone out. The Html widget sets innerHTML, which runs no <script>: an image's onerror does.
+ENTER_GROUNDS = (
+    '<img src="data:," alt="" style="display:none" onerror="if(!window.__affvizEnter){window.__affvizEnter=1;'
+    "document.addEventListener('keydown',function(e){if(e.key!=='Enter'||e.isComposing||!e.target||"
+    "e.target.tagName!=='INPUT')return;var n=e.target,l=null;for(var k=0;k<6&&n&&!l;k++){n=n.parentElement;"
+    "l=n&&n.querySelector('label');}if(!l||l.textContent.trim()!=='Question')return;e.preventDefault();"
+    "setTimeout(function(){var b=[].find.call(document.querySelectorAll('button'),function(x){"
+    "return x.textContent.trim()==='Ground';});if(b)b.click();},150);},true);}\">")
 
 
 @dataclass
@@ -36,6 +48,7 @@ class Answer:
     values: np.ndarray
     latency_ms: float
     query: str
+    affordance: str | None = None   # what the query was about (an interaction image may show another affordance)
 
 
 def _fmt_metrics(m: dict | None) -> str:
@@ -45,6 +58,12 @@ def _fmt_metrics(m: dict | None) -> str:
     # Two short lines: a pane label must stay narrower than the pane pitch.
     return (f"AUC {f(m['auc'], 100, 1)} · aIoU {f(m['aiou'], 100, 1)}\n"
             f"SIM {f(m['sim'], 1, 3)} · MAE {f(m['mae'], 1, 3)}")
+
+
+def _wrap(text: str, width: int = 34, lines: int = 3) -> str:
+    """A pane caption in a few short lines (a pane label must stay narrower than the pane)."""
+    out = textwrap.wrap(text, width) or [""]
+    return "\n".join(out[:lines]) + (" …" if len(out) > lines else "")
 
 
 def draw_boxes(image: np.ndarray, subject, obj, *, max_side: int = 320) -> np.ndarray:
@@ -87,7 +106,12 @@ class Session:
         self.sample: Sample | None = None
         self.ids: list[str] = []
         self.index = 0
+        self.entry_affs: list[str | None] = []   # per list entry: the affordance it is about (a table's rows)
+        self.group: tuple[str, list[tuple[str, str]]] | None = None   # (what, pairs) picked in the metrics
+        self._shown: tuple[str, str] | None = None   # (sample, affordance) drawn last
+        self.url = None
         self.answers: dict[str, Answer] = {}
+        self.reasons: dict[str, str] = {}   # model name → why its pane has no answer (shown as the caption)
         self.image: np.ndarray | None = None
         self.image_info: InteractionImage | None = None
         self.worker = LatestWorker(f"affviz-session-{client.client_id}", self._job_failed)
@@ -99,6 +123,10 @@ class Session:
 
         self.editor = EditPanel(self)
         self._building = False
+        # The page reports its address (?sample=…) once it has drawn the panel: a reload reopens that view.
+        from affviz.app.urlstate import PageUrl
+
+        self.url = PageUrl(client.gui, app, self.guarded(self.restore_view))
         self.refilter()
 
     # --- messages ----------------------------------------------------------------------------------------
@@ -144,22 +172,38 @@ class Session:
             self.cls = gui.add_dropdown("Class", (ALL, *ds.classes))
             affs = tuple(self.app.affordances) or ("",)
             self.aff = gui.add_dropdown("Affordance", affs, initial_value=affs[0])
-            self.only_labelled = gui.add_checkbox("Only samples labelled for it", True)
-            self.find = gui.add_text("Find sample id", "")
-            self.sort = gui.add_dropdown("Sort by", ("dataset order",))
+            self.only_labelled = gui.add_checkbox("Only samples labelled for it", self.app.labelled_for(affs[0]))
+            self.find = gui.add_text("Find sample id", "", hint="part of a sample id, any case: the list narrows "
+                                     "to every match")
+            self.find_note = gui.add_markdown("", visible=False)
+            self.sort = gui.add_dropdown("Sort by", ("dataset order",),
+                                         hint="worst first by the metric of the affordance on screen (after "
+                                              "Metrics → Compute dataset metrics)")
+            self.group_md = gui.add_markdown("", visible=False)
+            self.ungroup_btn = gui.add_button("Show all samples", icon="x", visible=False)
             self.prev_btn = gui.add_button("Previous sample", icon="chevron-left")
             self.next_btn = gui.add_button("Next sample", icon="chevron-right")
             self.facts = gui.add_markdown("")
-        for h in (self.split, self.cls, self.only_labelled, self.sort):
-            h.on_update(g(lambda _: self.refilter()))
+        for h in (self.split, self.cls, self.only_labelled):
+            h.on_update(g(lambda _: self.refilter(ungroup=True)))
+        self.sort.on_update(g(lambda _: self.refilter(jump=True)))
         self.aff.on_update(g(lambda _: self.on_affordance()))
         self.find.on_update(g(lambda _: self.on_find()))
+        self.ungroup_btn.on_click(g(lambda _: self.refilter(ungroup=True)))
         self.prev_btn.on_click(g(lambda _: self.step(-1)))
         self.next_btn.on_click(g(lambda _: self.step(+1)))
+        # Keyboard (viser's command palette; ignored while typing in a field). W A S D Q E and the arrows move the
+        # camera, so these keys avoid them.
+        for label, key, mod, fn in (("Next sample", "N", None, lambda: self.step(+1)),
+                                    ("Previous sample", "P", None, lambda: self.step(-1)),
+                                    ("Next affordance", "T", None, lambda: self.step_affordance(+1)),
+                                    ("Previous affordance", "T", "shift", lambda: self.step_affordance(-1))):
+            gui.add_command(label, hotkey=key, modifier=mod).on_trigger(g(lambda _, fn=fn: fn()))
 
         with gui.add_folder("Ask"):
-            self.question = gui.add_text("Question", "")
+            self.question = gui.add_text("Question", "", hint="Enter grounds it")
             self.ground_btn = gui.add_button("Ground", icon="send")
+            gui.add_html(ENTER_GROUNDS)
             self.questions = gui.add_dropdown("Dataset questions", ("",))
             self.images = gui.add_dropdown("Interaction image", ("(none)",))
             self.image_view = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="image")
@@ -185,7 +229,7 @@ class Session:
                 self.add_text = gui.add_text("Checkpoint / folder", "", hint=hint, disabled=not free_text)
                 self.add_btn = gui.add_button("Add model", icon="plus")
             self.status = gui.add_markdown("")
-        self.ground_btn.on_click(g(lambda _: self.ground()))
+        self.ground_btn.on_click(g(lambda _: self.ground(explicit=True)))
         self.questions.on_update(g(lambda _: self.on_pick_question()))
         self.images.on_update(g(lambda _: self.on_pick_image()))
         self.upload.on_upload(g(lambda _: self.on_upload()))
@@ -203,62 +247,231 @@ class Session:
             self.legend = gui.add_markdown("", visible=False)
             self.point_size = gui.add_slider("Point size", 0.005, 0.08, 0.005, self.style.point_size)
             self.mesh_on = gui.add_checkbox("Show mesh", True)
-            self.reset_cam = gui.add_button("Reset camera", icon="focus-2")
-        for h in (self.cmap, self.binarize, self.threshold, self.diff, self.argmax, self.point_size, self.mesh_on):
+            self.far_side = gui.add_checkbox("Hide far side (thin walls)", False,
+                                             hint="an opaque surface just inside the points: labels inside an "
+                                                  "object no longer show through its wall")
+            self.presets = gui.add_button_group("View from", ("Front", "Side", "Top", "Fit"))
+            self.readout = gui.add_markdown("Click a point (when not editing) to read its values.")
+        for h in (self.cmap, self.binarize, self.threshold, self.diff, self.argmax, self.point_size, self.mesh_on,
+                  self.far_side):
             h.on_update(g(lambda _: self.redraw()))
-        self.reset_cam.on_click(g(lambda _: self.panes.frame_camera()))
+        self.presets.on_click(g(lambda e: self.panes.view(e.target.value.lower())))
+        self.client.scene.on_click()(self._on_scene_click)   # the readout (editing has its own click handler)
+        self._readout_at: int | None = None
+        self._thumbs: dict[int, np.ndarray] = {}
 
         with gui.add_folder("Metrics"):
             self.metrics_md = gui.add_markdown("")
-            self.table_btn = gui.add_button("Compute dataset metrics", icon="table")
-            self.progress = gui.add_progress_bar(0.0, visible=False)
-            self.table_md = gui.add_markdown("")
-            self.hist = gui.add_image(np.full((8, 8, 3), 255, np.uint8), label="per-sample AUC", visible=False)
-        self.table_btn.on_click(g(lambda _: self.app.tables.start(self)))
+            from affviz.app.tables import MetricsPanel
+
+            self.metrics = MetricsPanel(self, gui)   # dataset metrics: tables, histograms, "show these samples"
 
         with gui.add_folder("Export", expand_by_default=False):
             self.ply_btn = gui.add_button("Download panes (PLY)", icon="download")
+            self.png_width = gui.add_dropdown("PNG width (px)", ("1280", "1920", "2560", "3840"), initial_value="1920")
             self.png_btn = gui.add_button("Download view (PNG)", icon="photo")
         self.ply_btn.on_click(g(lambda _: self.export_ply()))
         self.png_btn.on_click(g(lambda _: self.export_png()))
 
     # --- browsing ----------------------------------------------------------------------------------------
-    def refilter(self) -> None:
-        """Recompute the sample list from the filters and the sort, keeping the current sample if it survives."""
-        ids = self.app.filter_ids(split=self.split.value, cls=self.cls.value,
-                                  affordance=self.aff.value if self.only_labelled.value else None)
-        ids = self.app.tables.sorted_ids(ids, self.sort.value)
-        current = self.sample.id if self.sample else None
-        self.ids = ids
-        self.index = ids.index(current) if current in ids else 0
+    def refilter(self, *, ungroup: bool = False, jump: bool = False, keep_view: bool = False,
+                 prefer: str | None = None) -> None:
+        """Recompute the sample list — a metrics group (see :meth:`show_group`), else the filters narrowed by Find —
+        and its order. The current sample (or ``prefer``) stays shown if it survives, else (and with ``jump``) the
+        first entry: the worst when sorted by a metric. ``keep_view``: do not redraw a sample that stays."""
+        if ungroup:
+            self.group = None
+        aff = self.aff.value
+        if self.group is not None:
+            pairs = list(self.group[1])
+        else:
+            ids = self.app.filter_ids(split=self.split.value, cls=self.cls.value,
+                                      affordance=aff if self.only_labelled.value else None)
+            pairs = [(i, aff) for i in self._found(ids)]
+        pairs = self.app.tables.sorted_pairs(pairs, self.sort.value)   # each by its own affordance's metric
+        self.ids = [sid for sid, _ in pairs]
+        self.entry_affs = [a for _, a in pairs] if self.group is not None else [None] * len(pairs)
+        current = prefer or (self.sample.id if self.sample else None)
+        here = [i for i, (sid, a) in enumerate(pairs) if sid == current and (self.group is None or a == aff)]
+        self.index = here[0] if here and not jump else 0
+        self.group_md.content = (f"**{len(pairs)} samples** from the metrics: {md_escape(self.group[0])}"
+                                 if self.group is not None else "")
+        self.group_md.visible = self.ungroup_btn.visible = self.group is not None
+        self._go(keep_view=keep_view)
+
+    def _found(self, ids: list[str]) -> list[str]:
+        """``ids`` narrowed to those containing the Find text (any case); all of them when none does."""
+        text = self.find.value.strip()
+        self.find_note.visible = bool(text)
+        if not text:
+            return ids
+        hits = [i for i in ids if text.lower() in i.lower()]
+        elsewhere = sum(1 for i in self.ds.ids if text.lower() in i.lower()) - len(hits)
+        outside = f" ({elsewhere} more outside these filters)" if elsewhere else ""
+        if not hits:
+            self.find_note.content = f"No sample id in this list contains {md_code(text)}{outside}."
+            return ids
+        self.find_note.content = f"**{len(hits)}** sample ids contain {md_code(text)}{outside}."
+        return hits
+
+    def show_group(self, what: str, pairs) -> None:
+        """Make a table row's or histogram range's (sample, affordance) pairs the list, and show its first."""
+        self.group = (what, list(pairs))
+        self.refilter(jump=True)
+
+    def sort_options_changed(self, options: tuple[str, ...]) -> None:
+        self._building = True
+        try:
+            self.sort.options = options
+        finally:
+            self._building = False
+
+    def _go(self, *, keep_view: bool = False) -> None:
+        """Show entry ``self.index`` (with its own affordance in a metrics group)."""
+        if self.ids and self.entry_affs[self.index] not in (None, self.aff.value) \
+                and self.entry_affs[self.index] in self.aff.options:
+            self._building = True
+            try:
+                self.aff.value = self.entry_affs[self.index]
+            finally:
+                self._building = False
+        if keep_view and self.ids and self.sample is not None and \
+                self._shown == (self.ids[self.index], self.aff.value):
+            self._show_facts()
+            self.write_url()
+            return
         self.show_sample()
 
     def on_find(self) -> None:
-        text = self.find.value.strip()
-        if not text:
-            return
-        hit = next((i for i, sid in enumerate(self.ids) if text in sid), None)
-        if hit is None:
-            self.status.content = f"No sample id containing {md_code(text)} in the current list."
-            return
-        self.index = hit
-        self.show_sample()
+        self.refilter(ungroup=True, keep_view=True)
 
     def step(self, delta: int) -> None:
         if self.ids:
             self.index = (self.index + delta) % len(self.ids)
-            self.show_sample()
+            self._go()
+
+    def step_affordance(self, delta: int) -> None:
+        """The next (previous) affordance labelled on this sample (any affordance when none is)."""
+        options = list(self.aff.options)
+        mine = [a for a in options if self.sample is not None and a in self.sample.labels] or options
+        cur = self.aff.value
+        i = mine.index(cur) if cur in mine else (-1 if delta > 0 else 0)
+        new = mine[(i + delta) % len(mine)]
+        if new != cur:
+            self.aff.value = new   # runs on_affordance (the widget's callback)
 
     def on_affordance(self) -> None:
-        if self.only_labelled.value:
-            self.refilter()
+        if self._only_labelled_if_any():   # nothing labelled for it: every sample, from the one shown
+            self.refilter(keep_view=True)
+            return
+        if self.group is None and (self.only_labelled.value or self.app.tables.parse_sort(self.sort.value)):
+            self.refilter(keep_view=True)   # the list (labelled for it) and the order (its metric) follow
         else:
             self.show_sample()
+
+    # --- vocabulary and labelled samples (editing's hook) ---------------------------------------------------
+    def refresh_affordances(self) -> None:
+        """The vocabulary or the labelled samples changed (an affordance added, a save): the Affordance choices
+        follow, and the sample list is recomputed, keeping the shown sample (the list and the panes stay on the
+        same one)."""
+        affs = tuple(self.app.affordances) or ("",)
+        if tuple(self.aff.options) != affs:
+            self._building = True
+            try:
+                self.aff.options = affs
+            finally:
+                self._building = False
+        self._only_labelled_if_any()
+        if self.sample is not None:   # the entry the list is on (a Next may be waiting for a save) stays
+            self.refilter(keep_view=True, prefer=self.ids[self.index] if self.ids else None)
+
+    def _only_labelled_if_any(self) -> bool:
+        """"Only samples labelled for it" is off while nothing is labelled for the shown affordance (an empty list
+        would leave the panes on a sample the list does not have). True when it was just turned off."""
+        if not (self.only_labelled.value and not self.app.labelled_for(self.aff.value)):
+            return False
+        self._building = True
+        try:
+            self.only_labelled.value = False
+        finally:
+            self._building = False
+        return True
+
+    # --- the view in the page's address ------------------------------------------------------------------
+    def view_pairs(self) -> list[tuple[str, str]]:
+        """What the address says about this tab's view (see :mod:`affviz.app.urlstate`)."""
+        pairs = [("sample", self.sample.id)] if self.sample is not None else []
+        pairs += [("aff", self.aff.value), ("split", self.split.value)]
+        if self.cls.value != ALL:
+            pairs.append(("class", self.cls.value))
+        pairs += [("model", m) for m in self.active_models()] or [("model", "")]
+        pairs += [("diff", "1" if self.diff.value else "0"), ("argmax", "1" if self.argmax.value else "0")]
+        return pairs
+
+    def write_url(self) -> None:
+        if self.url is not None:
+            self.url.write(self.view_pairs())
+
+    def restore_view(self, view: dict[str, list[str]]) -> None:
+        """Show the view an address names (a reload, a shared link); what this dataset lacks is said, not shown."""
+        if not view:   # a plain address: it gets the view on screen
+            self.write_url()
+            return
+        missing = []
+        self._building = True
+        try:
+            for key, widget, what in (("split", self.split, "split"), ("class", self.cls, "class"),
+                                      ("aff", self.aff, "affordance")):
+                if key in view:
+                    if view[key][-1] in widget.options:
+                        widget.value = view[key][-1]
+                    else:
+                        missing.append(f"{what} {view[key][-1]!r}"[:120])
+            if "model" in view:
+                wanted = {m for m in view["model"] if m}
+                missing += [f"model {m!r}"[:120] for m in sorted(wanted - set(self.model_boxes))]
+                for name, box in self.model_boxes.items():
+                    box.value = name in wanted
+            for key, box in (("diff", self.diff), ("argmax", self.argmax)):
+                if key in view:
+                    box.value = view[key][-1] == "1"
+        finally:
+            self._building = False
+        sid = view.get("sample", [None])[-1]
+        if sid is not None and sid not in self.ds.ids:
+            missing.append(f"sample {sid!r}"[:120])
+            sid = None
+        if sid is not None and "aff" not in view:   # a typed address without one: an affordance it is labelled for
+            try:
+                own = [a for a in self.ds.sample(sid).labelled_affordances() if a in self.aff.options]
+            except AffvizError:
+                own = []
+            if own and self.aff.value not in own:
+                self._building = True
+                try:
+                    self.aff.value = own[0]
+                finally:
+                    self._building = False
+        if sid is not None:   # a typed address may name a sample its filters leave out: show the sample
+            for widget, off in ((self.only_labelled, False), (self.cls, ALL), (self.split, ALL)):
+                if sid in self.app.filter_ids(split=self.split.value, cls=self.cls.value,
+                                              affordance=self.aff.value if self.only_labelled.value else None):
+                    break
+                self._building = True
+                try:
+                    widget.value = off
+                finally:
+                    self._building = False
+        if missing:
+            self.notify("Not in this dataset", "The address names " + ", ".join(missing) + "; showing what there "
+                        "is instead.")
+        self.refilter(prefer=sid)
 
     def show_sample(self) -> None:
         if self.editor.intercept_leave():  # unsaved edits: a Save / Discard / Stay modal decides
             return
         if not self.ids:
+            self._shown = None
             self.facts.content = "No sample matches these filters."
             self.panes.show([], self.style)
             return
@@ -271,15 +484,25 @@ class Session:
         self.sample = s
         self.answers.clear()
         self.panes.set_object(s.points, s.mesh)
-        labelled = ", ".join(md_escape(a) for a in s.labelled_affordances()) or "none"
-        self.facts.content = (f"Sample **{self.index + 1} of {len(self.ids)}**  \n{md_code(s.id)}  \nclass "
-                              f"**{md_escape(s.object_class)}** · split **{md_escape(s.split)}** · {s.num_points} "
-                              f"points  \nlabelled: {labelled}")
+        self._shown = (s.id, self.aff.value)
+        self._show_facts()
         self._fill_queries()
         self.redraw()
         self.panes.frame_camera()
         self.ground()
         self.editor.sample_shown()
+
+    def _show_facts(self) -> None:
+        s = self.sample
+        labelled = ", ".join(md_escape(a) for a in s.labelled_affordances()) or "none"
+        found = self.find.value.strip() if self.group is None else ""
+        where = (f" · from the metrics" if self.group is not None else
+                 f" · ids containing {md_code(found)}" if found and all(found.lower() in i.lower() for i in self.ids)
+                 else "")
+        score = self.app.tables.score_text(self.sort.value, (s.id, self.aff.value))
+        self.facts.content = (f"Sample **{self.index + 1} of {len(self.ids)}**{where}  \n{md_code(s.id)}  \nclass "
+                              f"**{md_escape(s.object_class)}** · split **{md_escape(s.split)}** · {s.num_points} "
+                              f"points  \nlabelled: {labelled}" + (f"  \nsorted by {md_escape(score)}" if score else ""))
 
     def _fill_queries(self) -> None:
         s, aff = self.sample, self.aff.value
@@ -364,34 +587,46 @@ class Session:
     def active_models(self) -> list[str]:
         return [n for n, box in self.model_boxes.items() if box.value]
 
-    def ground(self, kinds: set[str] | None = None) -> None:
-        """Ask every active model that can answer the current query; a newer query supersedes this one."""
+    def ground(self, kinds: set[str] | None = None, *, explicit: bool = False) -> None:
+        """Ask every active model that can answer the current query; a newer query supersedes this one. A model
+        that cannot answer gets the reason in its pane instead (no image, no question, no saved prediction, its
+        error). ``explicit``: the user asked (Ground, Enter), so an empty question is said in a message too."""
         if self.sample is None:
             return
-        sample, text = self.sample, self.question.value.strip()
-        image = self.image
+        sample, aff, text = self.sample, self.aff.value, self.question.value.strip()
+        image, info = self.image, self.image_info
         boxes = None
-        if self.image_info is not None and (self.image_info.subject_box or self.image_info.object_box):
-            boxes = {k: v for k, v in (("subject", self.image_info.subject_box),
-                                       ("object", self.image_info.object_box)) if v is not None}
-        task = self.app.task_for(sample.id, self.aff.value, question=text, image=self.image_info)
-        todo = []
+        if info is not None and (info.subject_box or info.object_box):
+            boxes = {k: v for k, v in (("subject", info.subject_box), ("object", info.object_box)) if v is not None}
+        task = self.app.task_for(sample.id, aff, question=text, image=info)
+        todo, unasked = [], []
         for name in self.active_models():
             slot = self.app.models[name]
             reads = slot.inputs
             if kinds is not None and not (reads & (kinds | {"task", "knowledge"})):
                 continue
+            why = None
             if "text" in reads and not text:
+                why = "needs a question: the Question box is empty"
+                unasked.append(name)
+            elif "image" in reads and image is None:
+                why = "needs an image: pick an interaction image or upload one"
+            elif "task" in reads and task is None:
+                why = f"no saved prediction for this task: the dataset has no task for {aff!r} of this sample"
+            if why is not None:
+                self.answers.pop(name, None)   # an older answer was for another question, image or sample
+                self.reasons[name] = why
                 continue
-            if "image" in reads and image is None:
-                continue
-            if "task" in reads and task is None:
-                self.answers.pop(name, None)   # saved predictions answer dataset tasks only
-                continue
+            self.reasons[name] = "asking …"
             todo.append(name)
+        if explicit and unasked:
+            self.notify("Empty question", f"Type a question in the Question box: {', '.join(unasked)} "
+                        f"{'was' if len(unasked) == 1 else 'were'} not run.")
+        if unasked or not todo:
+            self.redraw()
+        self.show_answers()
         if not todo:
             return
-        self.status.content = "Grounding …"
 
         def job(gen: int) -> None:
             for name in todo:
@@ -410,22 +645,52 @@ class Session:
                     if "boxes" in slot.inputs:
                         query["boxes"] = boxes
                 t = time.perf_counter()
-                values = slot.predict(sample.points, **query)
+                try:
+                    values = slot.predict(sample.points, **query)
+                except AffvizError as exc:   # this model's failure is its pane's caption; the others still answer
+                    if self.worker.is_current(gen) and self.sample is sample:
+                        self.answers.pop(name, None)
+                        self.reasons[name] = f"⚠ {self.app.public(exc.problem)}"   # (the file is in the log)
+                        print(f"affviz: {name} cannot answer: {self.app.public(exc)}", file=sys.stderr)
+                        self.redraw()
+                        self.show_answers()
+                    continue
                 ms = (time.perf_counter() - t) * 1e3
                 if not self.worker.is_current(gen) or self.sample is not sample:
                     return
                 if "task" in slot.inputs:
-                    what = f"saved prediction of task {task.id}"
+                    what, about = f"saved prediction of task {task.id}", task.affordance
                 elif "text" in slot.inputs:
-                    what = text
+                    what, about = text, aff
                 else:
-                    what = getattr(self.image_info.path, "name", str(self.image_info.path))
-                self.answers[name] = Answer(values, ms, what)
+                    what, about = getattr(info.path, "name", str(info.path)), info.affordance
+                self.reasons.pop(name, None)
+                self.answers[name] = Answer(values, ms, what, about)
                 self.redraw()
-            self.status.content = "  \n".join(f"**{md_escape(n)}**: {a.latency_ms:.0f} ms"
-                                              for n, a in self.answers.items())
+                self.show_answers()
 
         self.worker.submit(job)
+
+    def show_answers(self) -> None:
+        """The Ask folder's status: per active model its latency, or why it has no answer (as its pane says)."""
+        lines = []
+        for name in self.active_models():
+            a = self.answers.get(name)
+            if a is None:
+                lines.append(f"**{md_escape(name)}**: {md_escape(self.reasons.get(name, 'asking …'))}")
+                continue
+            other = self.withheld(name)
+            lines.append(f"**{md_escape(name)}**: {a.latency_ms:.0f} ms"
+                         + (f" · ⚠ not scored: {md_escape(other)}" if other else ""))
+        self.status.content = "  \n".join(lines)
+
+    def withheld(self, name: str) -> str | None:
+        """Why ``name``'s answer is not scored against the shown ground truth (it answered an interaction image of
+        another affordance), or None."""
+        a = self.answers.get(name)
+        if a is None or a.affordance is None or a.affordance == self.aff.value:
+            return None
+        return f"the image shows {a.affordance!r}, the ground truth is {self.aff.value!r}"
 
     # --- drawing -----------------------------------------------------------------------------------------
     def gt(self) -> np.ndarray | None:
@@ -443,18 +708,26 @@ class Session:
         first = None
         for name in self.active_models():
             a = self.answers.get(name)
-            if a is None:
-                views.append(View(pane_key(name), name, zeros, caption="(no answer yet)"))
+            if a is None:   # why not: no image, no question, no saved prediction, the model's error; or asking
+                views.append(View(pane_key(name), name, zeros, caption=_wrap(self.reasons.get(name, "asking …"))))
                 continue
-            m = sample_metrics(a.values, gt) if gt is not None else None
-            views.append(View(pane_key(name), name, a.values, caption=f"{_fmt_metrics(m)}\n{a.latency_ms:.0f} ms"))
+            other = self.withheld(name)
+            if other is not None:   # not silently scored against labels of another affordance
+                caption = _wrap(f"⚠ not scored: {other}") + f"\n{a.latency_ms:.0f} ms"
+            else:
+                m = sample_metrics(a.values, gt) if gt is not None else None
+                caption = f"{_fmt_metrics(m)}\n{a.latency_ms:.0f} ms"
+            views.append(View(pane_key(name), name, a.values, caption=caption))
             first = first or (name, a)
         if self.diff.value and first is not None and gt is not None:
-            views.append(View("diff", f"{first[0]} − GT", first[1].values - gt, kind="diff"))
+            other = self.withheld(first[0])
+            views.append(View("diff", f"{first[0]} − GT", first[1].values - gt, kind="diff",
+                              caption=_wrap(f"⚠ {other}") if other else ""))
         elif self.diff.value and gt is not None and self.active_models():
             # A placeholder until an answer comes, so the row (and the camera framing it) does not change under it.
-            views.append(View("diff", f"{self.active_models()[0]} − GT", zeros, kind="diff",
-                              caption="(no answer yet)"))
+            name = self.active_models()[0]
+            views.append(View("diff", f"{name} − GT", zeros, kind="diff",
+                              caption=_wrap(self.reasons.get(name, "asking …"))))
         if self.argmax.value and s.labels:
             names = sorted(s.labels)
             colors, _ = cm.argmax_colors(np.stack([s.labels[a] for a in names]))
@@ -470,21 +743,28 @@ class Session:
         # an older redraw that computed its views before the answer arrived.
         with self._draw_lock:
             self._redraw()
+        self.write_url()   # the panes (models, difference, argmax) and the sample are in the address
 
     def _redraw(self) -> None:
         if self.sample is None:
             return
         self.style = Style(colormap=self.cmap.value, binarize=self.binarize.value,
                            threshold=float(self.threshold.value), point_size=float(self.point_size.value),
-                           show_mesh=self.mesh_on.value)
+                           show_mesh=self.mesh_on.value, hide_far_side=self.far_side.value)
         self.bar.image = cm.colorbar(self.style.colormap)
-        views = self.views()
+        views = self._in_canvas(self.views())
         self.panes.show(views, self.style)
+        if self._readout_at is not None:
+            self._show_readout(self._readout_at)
         rows = ["| pane | AUC | aIoU | SIM | MAE | ms |", "|---|---|---|---|---|---|"]
         gt = self.gt()
         for name in self.active_models():
             a = self.answers.get(name)
             if a is None or gt is None:
+                continue
+            if self.withheld(name):   # (finding 6: an image of another affordance is not scored)
+                rows.append(f"| {md_escape(name)} | not scored: {md_escape(self.withheld(name))} | | | | "
+                            f"{a.latency_ms:.0f} |")
                 continue
             m = sample_metrics(a.values, gt)
             f = lambda v, sc, d: "–" if np.isnan(v) else f"{v * sc:.{d}f}"  # noqa: E731
@@ -504,12 +784,97 @@ class Session:
         safe = pane_key(self.sample.id)
         self.client.send_file_download(f"{safe}_{self.aff.value}_panes.zip", buf.getvalue())
 
+    def _in_canvas(self, views: list[View]) -> list[View]:
+        """What the panes show besides the points: the question or image each prediction answered (the image
+        itself in the pane), and the argmax colours."""
+        for v in views:
+            name = next((n for n in self.active_models() if pane_key(n) == v.key), None)
+            a = self.answers.get(name) if name is not None else None
+            if a is not None:
+                v.query = a.query
+                if "image" in self.app.models[name].inputs and self.image is not None:
+                    # The picture this answer was asked about: kept with the answer (a newer pick re-asks).
+                    if id(a) not in self._thumbs:
+                        from affviz.app.legends import thumbnail
+
+                        self._thumbs = {k: t for k, t in self._thumbs.items()
+                                        if k in {id(x) for x in self.answers.values()}}
+                        self._thumbs[id(a)] = thumbnail(self.image)
+                    v.image = self._thumbs[id(a)]
+            if v.key == "argmax" and self.sample is not None:
+                names = sorted(self.sample.labels)
+                v.legend = tuple((n, tuple(int(c) for c in cm.CATEGORICAL[i % len(cm.CATEGORICAL)]))
+                                 for i, n in enumerate(names))
+        return views
+
+    # --- reading a point's values --------------------------------------------------------------------------
+    async def _on_scene_click(self, event) -> None:
+        # On viser's event loop: the pick runs on the tab's worker (the editor handles clicks while editing).
+        if self.editor.enabled:
+            return
+        self._read_point(event.ray_origin, event.ray_direction)
+
+    def _read_point(self, origin, direction) -> None:
+        """Off the event loop: find the clicked point, mark it in every pane and show its values."""
+        def job() -> None:
+            try:
+                hit = self.panes.pick(origin, direction, tolerance=max(0.75 * float(self.point_size.value), 0.02))
+                self._readout_at = None if hit is None else hit[1]
+                self.panes.mark(self._readout_at)
+                if hit is None:
+                    self.readout.content = "No point under the click (click a point of any pane)."
+                else:
+                    self._show_readout(hit[1])
+            except Exception as exc:  # noqa: BLE001 — a message, the server keeps serving
+                self._job_failed(exc)
+
+        threading.Thread(target=job, name="affviz-readout", daemon=True).start()
+
+    def _show_readout(self, i: int) -> None:
+        """The values of point ``i`` in every pane: GT, each model, their difference."""
+        if self.sample is None or i >= self.sample.num_points:
+            self.readout.content = ""
+            return
+        gt = self.gt()
+        rows = [f"**Point {i}** of {md_code(self.sample.id)}", "| pane | value |", "|---|---|",
+                f"| GT · {md_escape(self.aff.value)} | {'–' if gt is None else f'{float(gt[i]):.3f}'} |"]
+        for name in self.active_models():
+            a = self.answers.get(name)
+            if a is not None:
+                diff = "" if gt is None else f" ({float(a.values[i]) - float(gt[i]):+.3f} vs GT)"
+                rows.append(f"| {md_escape(name)} | {float(a.values[i]):.3f}{diff} |")
+        self.readout.content = "\n".join(rows)
+
     def export_png(self) -> None:
-        img = self.client.get_render(height=720, width=1280, transport_format="png")
+        """The view as shown, cropped to the panes, at the chosen width, on white; the affordance in the name."""
+        boxes = self.panes.screen_boxes()
+        cam = self.client.camera
+        w, h = int(cam.image_width), int(cam.image_height)
+        x0, y0, x1, y1 = (min(b[0] for b in boxes.values()), min(b[1] for b in boxes.values()),
+                          max(b[2] for b in boxes.values()), max(b[3] for b in boxes.values())) if boxes else (0, 0, w, h)
+        x0, y0, x1, y1 = max(0.0, x0), max(0.0, y0), min(float(w), x1), min(float(h), y1)
+        want = int(self.png_width.value)
+        scale = min(want / max(x1 - x0, 1.0), 8192 / max(w, h))   # the whole canvas is rendered, then cropped
+        rw, rh = max(1, round(w * scale)), max(1, round(h * scale))
+        img = self.client.get_render(height=rh, width=rw, transport_format="png", timeout=120)
+        crop = img[round(y0 * scale):round(y1 * scale), round(x0 * scale):round(x1 * scale)]
+        if crop.shape[-1] == 4 and crop[..., 3].any():   # tighter: to what is drawn (the background is transparent)
+            ys, xs = np.nonzero(crop[..., 3])
+            m = max(4, round(12 * scale))
+            crop = crop[max(0, ys.min() - m):ys.max() + 1 + m, max(0, xs.min() - m):xs.max() + 1 + m]
+        rgba = Image.fromarray(crop)
+        out = Image.new("RGB", rgba.size, (255, 255, 255))
+        out.paste(rgba, mask=rgba.getchannel("A") if rgba.mode == "RGBA" else None)
+        if out.width != want:
+            out = out.resize((want, max(1, round(out.height * want / out.width))), Image.LANCZOS)
         buf = io.BytesIO()
-        Image.fromarray(img).save(buf, format="PNG")
-        self.client.send_file_download(f"{pane_key(self.sample.id if self.sample else 'view')}.png", buf.getvalue())
+        out.save(buf, format="PNG")
+        name = pane_key(self.sample.id if self.sample else "view")
+        self.client.send_file_download(f"{name}_{pane_key(self.aff.value)}_view.png", buf.getvalue(),
+                                       save_immediately=True)   # asked for by a click: no second click to save
 
     def close(self) -> None:
+        if self.url is not None:
+            self.url.close()
         self.worker.stop()
         self.editor.close()

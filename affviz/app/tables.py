@@ -1,7 +1,11 @@
-"""Dataset-wide metric tables, computed in the background with a progress bar, cached, usable for sorting."""
+"""Dataset-wide metric tables: computed in the background (a count and an ETA), cached per task, shown per tab as
+tables, a class x affordance matrix and a histogram per model, each of which can become the tab's sample list; the
+per-sample scores also sort the list, by the metric of the affordance on screen."""
 from __future__ import annotations
 
 import threading
+import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,129 +20,332 @@ if TYPE_CHECKING:
     from affviz.app.server import App
     from affviz.app.session import Session
 
+ALL = "(all)"
 METRIC_NAMES = {"auc": "AUC", "aiou": "aIoU", "sim": "SIM", "mae": "MAE"}
 WORST_FIRST = {"auc": False, "aiou": False, "sim": False, "mae": True}  # True: larger is worse
+DATASET_ORDER = "dataset order"
+RANGES = ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.0))   # the histogram's clickable AUC ranges
+NO_PICK = "(pick a row of the tables)"
+
+Pair = tuple[str, str]   # (sample id, affordance)
 
 
-def histogram(values: list[float], *, width: int = 300, height: int = 110, bins: int = 20) -> np.ndarray:
-    """A bar chart of per-sample values in [0, 1] as an RGB image."""
+def histogram(values: list[float], *, width: int = 300, height: int = 120, bins: int = 20,
+              title: str = "") -> np.ndarray:
+    """A bar chart of per-sample values in [0, 1] as an RGB image, each bar's count written above it, with the
+    clickable ranges (:data:`RANGES`) marked under the axis."""
     v = np.asarray([x for x in values if np.isfinite(x)])
     counts, _ = np.histogram(v, bins=bins, range=(0, 1))
     im = Image.new("RGB", (width, height), (255, 255, 255))
     d = ImageDraw.Draw(im)
     top = max(int(counts.max()) if counts.size else 1, 1)
-    bw = (width - 20) / bins
+    x0, x1, base = 10, width - 10, height - 18
+    bw = (x1 - x0) / bins
     for i, c in enumerate(counts):
-        h = (height - 25) * c / top
-        d.rectangle([10 + i * bw, height - 15 - h, 10 + (i + 1) * bw - 2, height - 15], fill=(214, 60, 60))
-    d.line([10, height - 15, width - 10, height - 15], fill=(0, 0, 0))
-    d.text((10, height - 13), "0", fill=(0, 0, 0))
-    d.text((width - 18, height - 13), "1", fill=(0, 0, 0))
-    d.text((width // 2 - 20, 2), f"n = {len(v)}", fill=(0, 0, 0))
+        h = (base - 30) * c / top
+        d.rectangle([x0 + i * bw, base - h, x0 + (i + 1) * bw - 2, base], fill=(214, 60, 60))
+        if c:
+            d.text((x0 + i * bw + 1, base - h - 11), str(int(c)), fill=(0, 0, 0))
+    d.line([x0, base, x1, base], fill=(0, 0, 0))
+    for lo, _ in RANGES[1:]:
+        x = x0 + lo * (x1 - x0)
+        d.line([x, base, x, base + 4], fill=(0, 0, 0))
+    for lo, _ in RANGES:
+        d.text((x0 + lo * (x1 - x0) + 2, base + 4), f"{lo:.1f}", fill=(0, 0, 0))
+    d.text((x1 - 8, base + 4), "1", fill=(0, 0, 0))
+    d.text((x0, 2), f"{title}  n = {len(v)}".strip(), fill=(0, 0, 0))
     return np.asarray(im)
 
 
+@dataclass(frozen=True)
+class Group:
+    """What a table row or a histogram range stands for: (sample, affordance) pairs of the evaluated split."""
+    label: str
+    pairs: tuple[Pair, ...]
+
+
+def _pct(v: float) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{100 * v:.1f}"
+
+
+def _fmt(v: float, scale: float, digits: int) -> str:
+    return "–" if not np.isfinite(v) else f"{v * scale:.{digits}f}"
+
+
 class DatasetTables:
-    """Per (model, split) metric rows over the dataset's tasks; one computation at a time per key."""
+    """Metric rows per model and dataset task (shared by every tab), computed once per task."""
 
     def __init__(self, app: "App"):
         self.app = app
-        self._rows: dict[tuple[str, str], list[dict]] = {}
+        self._rows: dict[str, dict[str, dict]] = {}        # model -> task id -> row
+        self._model_locks: dict[str, threading.Lock] = {}
         self._lock = threading.Lock()
-        self._running: set[tuple[str, str]] = set()
 
+    # --- what was computed ---------------------------------------------------------------------------------
+    def models(self) -> list[str]:
+        return [m for m, rows in self._rows.items() if rows]
+
+    def rows(self, model: str, split: str) -> list[dict]:
+        rows = list(self._rows.get(model, {}).values())
+        return rows if split == ALL else [r for r in rows if r["split"] == split]
+
+    def pair_scores(self, model: str, metric: str) -> dict[Pair, float]:
+        """The per-sample figure of each (sample, affordance): the mean over its tasks (several questions or
+        images), NaN where no task has a positive point."""
+        values: dict[Pair, list[float]] = {}
+        for r in list(self._rows.get(model, {}).values()):
+            values.setdefault((r["sample_id"], r["affordance"]), []).append(r[metric])
+        return {k: (float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")) for k, v in values.items()}
+
+    # --- sorting -------------------------------------------------------------------------------------------
     def sort_options(self) -> tuple[str, ...]:
-        opts = ["dataset order"]
-        for model, split in self._rows:
-            opts += [f"{model} · {METRIC_NAMES[m]} worst first ({split})" for m in METRIC_NAMES]
-        return tuple(opts)
+        return (DATASET_ORDER, *(f"{m} · {label} worst first" for m in self.models()
+                                 for label in METRIC_NAMES.values()))
 
-    def sorted_ids(self, ids: list[str], option: str) -> list[str]:
-        for (model, split), rows in self._rows.items():
-            for m, label in METRIC_NAMES.items():
-                if option == f"{model} · {label} worst first ({split})":
-                    per_sample: dict[str, list[float]] = {}
-                    for r in rows:
-                        per_sample.setdefault(r["sample_id"], []).append(r[m])
-                    score = {sid: np.nanmean(v) if np.isfinite(v).any() else np.nan
-                             for sid, v in per_sample.items()}
-                    sign = -1.0 if WORST_FIRST[m] else 1.0
-                    # Unscored samples go last.
-                    return sorted(ids, key=lambda s: (not np.isfinite(score.get(s, np.nan)),
-                                                      sign * score.get(s, 0.0) if np.isfinite(score.get(s, np.nan))
-                                                      else 0.0))
-        return ids
+    def parse_sort(self, option: str) -> tuple[str, str] | None:
+        """(model, metric) of a "worst first" option, or None for the dataset order."""
+        for m in self.models():
+            for key, label in METRIC_NAMES.items():
+                if option == f"{m} · {label} worst first":
+                    return m, key
+        return None
 
+    def sorted_pairs(self, pairs: list[Pair], option: str) -> list[Pair]:
+        """``pairs`` worst first by the option's metric of each pair's own affordance (stable: ties keep the list's
+        order); pairs without a score (not evaluated, or no positive point) last."""
+        parsed = self.parse_sort(option)
+        if parsed is None:
+            return list(pairs)
+        model, metric = parsed
+        score = self.pair_scores(model, metric)
+        sign = -1.0 if WORST_FIRST[metric] else 1.0
+
+        def key(pair: Pair):
+            v = score.get(pair, float("nan"))
+            return (0, sign * v) if np.isfinite(v) else (1, 0.0)
+        return sorted(pairs, key=key)
+
+    def score_text(self, option: str, pair: Pair) -> str:
+        """'height AUC 59.3 on grasp' for the facts of a sorted list ('' for the dataset order)."""
+        parsed = self.parse_sort(option)
+        if parsed is None:
+            return ""
+        model, metric = parsed
+        v = self.pair_scores(model, metric).get(pair)
+        label = METRIC_NAMES[metric]
+        if v is None:
+            return f"{model} {label}: not evaluated (compute the metrics on this sample's split)"
+        shown = _pct(v) if metric in ("auc", "aiou") else ("–" if not np.isfinite(v) else f"{v:.3f}")
+        return f"{model} {label} {shown} on {pair[1]}"
+
+    # --- groups (what the tables' rows and the histograms' ranges stand for) --------------------------------
+    def groups(self, models: list[str], split: str) -> list[Group]:
+        """Overall, per class, per affordance, per class x affordance, each labelled with every model's AUC and
+        sorted worst first (by the first model) within its kind."""
+        rows = [r for m in models for r in self.rows(m, split)]
+        if not rows:
+            return []
+        auc = {m: self.pair_scores(m, "auc") for m in models}
+        kinds = (("overall", lambda r: "overall"), ("class", lambda r: f"class {r['object_class']}"),
+                 ("aff", lambda r: f"aff {r['affordance']}"),
+                 ("cell", lambda r: f"{r['object_class']} × {r['affordance']}"))
+        out = []
+        for _kind, name_of in kinds:
+            members: dict[str, dict[Pair, None]] = {}
+            for r in sorted(rows, key=lambda r: self._order(r["sample_id"])):
+                members.setdefault(name_of(r), {})[(r["sample_id"], r["affordance"])] = None
+            made = []
+            for name, pairs in members.items():
+                figs = [float(np.nanmean([auc[m].get(p, np.nan) for p in pairs]))
+                        if np.isfinite([auc[m].get(p, np.nan) for p in pairs]).any() else float("nan")
+                        for m in models]
+                label = f"{name} · {len(pairs)} · AUC " + " / ".join(_pct(f) for f in figs)
+                made.append((figs[0] if np.isfinite(figs[0]) else np.inf, Group(label, tuple(pairs))))
+            out += [g for _, g in sorted(made, key=lambda t: t[0])]
+        return out
+
+    def range_groups(self, model: str, split: str) -> list[Group]:
+        """The histogram's ranges for one model: the pairs whose AUC falls in each (the last range includes 1)."""
+        pairs = {(r["sample_id"], r["affordance"]) for r in self.rows(model, split)}
+        auc = self.pair_scores(model, "auc")
+        ordered = sorted(pairs, key=lambda p: self._order(p[0]))
+        out = []
+        for k, (lo, hi) in enumerate(RANGES):
+            last = k == len(RANGES) - 1
+            inside = tuple(p for p in ordered if np.isfinite(auc.get(p, np.nan))
+                           and lo <= auc[p] and (auc[p] < hi or (last and auc[p] <= hi)))
+            out.append(Group(f"{lo:.1f}–{hi:.1f}: {len(inside)}", inside))
+        return out
+
+    def _order(self, sample_id: str) -> int:
+        index = getattr(self, "_index", None)
+        if index is None:
+            index = self._index = {sid: i for i, sid in enumerate(self.app.dataset.ids)}
+        return index.get(sample_id, len(index))
+
+    # --- computing -----------------------------------------------------------------------------------------
     def start(self, session: "Session") -> None:
-        split = session.split.value
-        split = None if split == "(all)" else split
+        split = session.metrics.split.value
         models = session.active_models()
-        threading.Thread(target=self._compute, args=(session, models, split), daemon=True).start()
+        threading.Thread(target=self._compute, args=(session, models, split), name="affviz-tables",
+                         daemon=True).start()
 
-    def _compute(self, session: "Session", models: list[str], split: str | None) -> None:
+    def _compute(self, session: "Session", models: list[str], split: str) -> None:
         ds = self.app.dataset
-        tasks = ds.tasks(split)
-        key_split = split or "all"
-        session.progress.visible = True
-        session.progress.value = 0.0
-        total = max(len(tasks) * max(len(models), 1), 1)
-        done = 0
+        tasks = ds.tasks(None if split == ALL else split)
+        panel = session.metrics
+        todo = {m: [t for t in tasks if t.id not in self._rows.get(m, {})] for m in models}
+        total = sum(len(v) for v in todo.values())
+        done, t0, shown_at = 0, time.perf_counter(), 0.0
+        panel.progress_started(total)
         try:
             for name in models:
-                key = (name, key_split)
                 with self._lock:
-                    if key in self._running:
-                        continue
-                    self._running.add(key)
-                try:
-                    if key not in self._rows:
-                        slot = self.app.models[name]
-                        rows = []
-                        for task in tasks:
-                            done += 1
-                            if done % 5 == 0:
-                                session.progress.value = 100.0 * done / total
-                            try:
-                                sample = ds.sample(task.sample_id)
-                                gt = sample.labels.get(task.affordance)
-                                if gt is None:
-                                    continue
-                                pred = slot.predict(sample.points, **query_of(task, slot.inputs))
-                            except AffvizError:
-                                continue
-                            rows.append({"sample_id": task.sample_id, "object_class": sample.object_class,
-                                         "affordance": task.affordance, **sample_metrics(pred, gt)})
-                        self._rows[key] = rows
-                    else:
-                        done += len(tasks)
-                finally:
-                    with self._lock:
-                        self._running.discard(key)
+                    lock = self._model_locks.setdefault(name, threading.Lock())
+                with lock:   # a second tab asking for the same model waits, then finds the rows made
+                    rows = self._rows.setdefault(name, {})
+                    slot = self.app.models[name]
+                    for task in todo[name]:
+                        done += 1
+                        if task.id not in rows:
+                            row = self._score(slot, task)
+                            if row is not None:
+                                rows[task.id] = row
+                        now = time.perf_counter()
+                        if now - shown_at > 0.25 or done == total:
+                            shown_at = now
+                            panel.progress(done, total, (now - t0) / done * (total - done))
         finally:
-            session.progress.visible = False
-        self.show(session, models, key_split)
+            panel.progress_done()
+        panel.show(models, split)
 
-    def show(self, session: "Session", models: list[str], split: str) -> None:
+    def _score(self, slot, task) -> dict | None:
+        ds = self.app.dataset
+        try:
+            sample = ds.sample(task.sample_id)
+            gt = sample.labels.get(task.affordance)
+            if gt is None:
+                return None
+            pred = slot.predict(sample.points, **query_of(task, slot.inputs))
+        except AffvizError:
+            return None
+        return {"task": task.id, "sample_id": task.sample_id, "object_class": sample.object_class,
+                "affordance": task.affordance, "split": task.split or sample.split, **sample_metrics(pred, gt)}
+
+
+class MetricsPanel:
+    """One tab's dataset metrics (in its Metrics folder): the split to evaluate on (test by default), the button,
+    progress with a count and an ETA, the tables, a histogram per model, and the controls that turn a table row or a
+    histogram range into the tab's sample list (viser's markdown cannot be clicked)."""
+
+    def __init__(self, session: "Session", gui):
+        self.s = session
+        splits = tuple(session.ds.splits)
+        default = "test" if "test" in splits else (splits[0] if len(splits) == 1 else ALL)
+        self.split = gui.add_dropdown("Evaluate on", (*splits, ALL), initial_value=default,
+                                      hint="the split the dataset metrics are computed on")
+        self.button = gui.add_button("Compute dataset metrics", icon="table")
+        self.progress_bar = gui.add_progress_bar(0.0, visible=False)
+        self.progress_md = gui.add_markdown("", visible=False)
+        self.pick = gui.add_dropdown("Show the samples of", (NO_PICK,), visible=False,
+                                     hint="a row of the tables below: its samples become the list, worst first")
+        self.hist_folder = gui.add_folder("Histograms (per-sample AUC)", visible=False)
+        self.table_md = gui.add_markdown("")
+        self._hists: list = []
+        self._groups: dict[str, Group] = {}
+        self._lock = threading.Lock()
+        g = session.guarded
+        self.button.on_click(g(lambda _: session.app.tables.start(session)))
+        self.pick.on_update(g(lambda _: self._picked()))
+
+    # --- progress (called from the computing thread) -------------------------------------------------------
+    def progress_started(self, total: int) -> None:
+        self.progress_bar.value = 0.0
+        self.progress_bar.visible = total > 0
+        self.progress_md.content = f"Scoring {total} tasks …" if total else ""
+        self.progress_md.visible = total > 0
+
+    def progress(self, done: int, total: int, eta_s: float) -> None:
+        self.progress_bar.value = 100.0 * done / max(total, 1)
+        self.progress_md.content = f"Scored **{done} of {total}** tasks · about {eta_s:.0f} s left"
+
+    def progress_done(self) -> None:
+        self.progress_bar.visible = False
+        self.progress_md.visible = False
+
+    # --- results -------------------------------------------------------------------------------------------
+    def show(self, models: list[str], split: str) -> None:
+        tables = self.s.app.tables
+        models = [m for m in models if tables.rows(m, split)]
+        with self._lock:
+            self.table_md.content = self._tables_md(models, split) or "No model answered any task of this split."
+            groups = tables.groups(models, split)
+            self._groups = {g.label: g for g in groups}
+            self.s._building = True
+            try:
+                self.pick.options = (NO_PICK, *self._groups)
+                self.pick.value = NO_PICK
+            finally:
+                self.s._building = False
+            self.pick.visible = bool(groups)
+            for handle in self._hists:
+                handle.remove()
+            self._hists = []
+            with self.hist_folder:
+                for m in models:
+                    self._add_histogram(m, split)
+            self.hist_folder.visible = bool(models)
+        self.s.sort_options_changed(tables.sort_options())
+
+    def _add_histogram(self, model: str, split: str) -> None:
+        tables = self.s.app.tables
+        auc = tables.pair_scores(model, "auc")   # one value per (sample, affordance), as the ranges count them
+        values = [auc[p] for p in {(r["sample_id"], r["affordance"]) for r in tables.rows(model, split)}]
+        image = self.s.client.gui.add_image(histogram(values, title=f"{model} · {split}"), label=model)
+        ranges = tables.range_groups(model, split)
+        buttons = self.s.client.gui.add_button_group(f"{model}: show AUC", [g.label for g in ranges],
+                                                     hint="the samples whose AUC is in this range")
+        by_label = {g.label: g for g in ranges}
+        buttons.on_click(self.s.guarded(
+            lambda ev: self.s.show_group(f"{model} AUC {ev.target.value.split(':')[0]} ({split})",
+                                         by_label[ev.target.value].pairs)))
+        self._hists += [image, buttons]
+
+    def _picked(self) -> None:
+        group = self._groups.get(self.pick.value)
+        if group is not None:
+            self.s.show_group(f"{group.label.split(' · ')[0]} ({self.split.value})", group.pairs)
+
+    def _tables_md(self, models: list[str], split: str) -> str:
+        tables = self.s.app.tables
         lines = []
-        hist_values: list[float] = []
         for name in models:
-            rows = self._rows.get((name, split))
-            if not rows:
-                continue
+            rows = tables.rows(name, split)
             t = aggregate(rows)
-            f = lambda v, s, d: "–" if np.isnan(v) else f"{v * s:.{d}f}"  # noqa: E731
-            lines += [f"**{md_escape(name)}** on {md_escape(split)} ({len(rows)} tasks)", "",
+            lines += [f"**{md_escape(name)}** on **{md_escape(split)}** ({len(rows)} tasks)", "",
                       "| group | AUC | aIoU | SIM | MAE | n |", "|---|---|---|---|---|---|"]
             groups = [("overall", t["overall"])] + [(f"class {k}", v) for k, v in t["object_class"].items()] + \
                      [(f"aff {k}", v) for k, v in t["affordance"].items()]
             for g, v in groups:
-                lines.append(f"| {md_escape(g)} | {f(v['auc'], 100, 1)} | {f(v['aiou'], 100, 1)} | "
-                             f"{f(v['sim'], 1, 3)} | {f(v['mae'], 1, 3)} | {v['n']} |")
-            lines.append("")
-            if not hist_values:
-                hist_values = [r["auc"] for r in rows]
-        session.table_md.content = "\n".join(lines) or "No model answered any task of this split."
-        if hist_values:
-            session.hist.image = histogram(hist_values)
-            session.hist.visible = True
-        session.sort.options = self.sort_options()
+                lines.append(f"| {md_escape(g)} | {_fmt(v['auc'], 100, 1)} | {_fmt(v['aiou'], 100, 1)} | "
+                             f"{_fmt(v['sim'], 1, 3)} | {_fmt(v['mae'], 1, 3)} | {v['n']} |")
+            lines += ["", *self._matrix_md(rows), ""]
+        return "\n".join(lines)
+
+    @staticmethod
+    def _matrix_md(rows: list[dict]) -> list[str]:
+        """AUC per class (rows) x affordance (columns), '·' where the class has no task of that affordance."""
+        classes = sorted({r["object_class"] for r in rows})
+        affs = sorted({r["affordance"] for r in rows})
+        cells: dict[tuple[str, str], list[float]] = {}
+        for r in rows:
+            cells.setdefault((r["object_class"], r["affordance"]), []).append(r["auc"])
+        out = ["AUC, class × affordance:", "", "| class | " + " | ".join(md_escape(a) for a in affs) + " |",
+               "|---|" + "---|" * len(affs)]
+        for c in classes:
+            vals = []
+            for a in affs:
+                v = cells.get((c, a))
+                vals.append("·" if v is None else (_pct(float(np.nanmean(v))) if np.isfinite(v).any() else "–"))
+            out.append(f"| {md_escape(c)} | " + " | ".join(vals) + " |")
+        return out

@@ -6,9 +6,10 @@ points (N, 3) in the *points' own frame* (the frame the values were stored with;
 
 - :class:`PointIndex` — the KD-tree, a lazily built kNN graph and the object's scale, shared by every tool.
 - Picking: :func:`pick_ray` (click ray → point), :func:`visible_mask` (hidden-point removal),
-  :class:`Camera` + :func:`project` + :func:`box_select` (viser's rectangle select).
+  :class:`Camera` + :func:`project` + :func:`box_select` (viser's rectangle select) + :func:`polygon_select`.
 - Painting: :func:`brush` (one dab), :func:`apply_to_selection`, :func:`fill_region`.
-- Selections: :func:`grow`, :func:`shrink`, :func:`select_region`.
+- Selections: :func:`grow`, :func:`shrink`, :func:`select_region`, :func:`grow_region` (region growing that stops at
+  creases — normals and curvature by PCA of the neighbours, :attr:`PointIndex.normals` — or at a label edge).
 - Whole channel: :func:`smooth`, :func:`binarize`.
 - :class:`EditSession` — undo/redo as per-edit diffs, strokes grouped into one step, ``dirty`` against the saved values.
 
@@ -37,14 +38,17 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from affviz.core.errors import LabelError
 
 __all__ = [
-    "PointIndex", "Camera", "pick_ray", "visible_mask", "project", "box_select", "ray_to_frame",
+    "PointIndex", "Camera", "pick_ray", "visible_mask", "project", "box_select", "polygon_select", "depth_visible",
+    "ray_to_frame",
     "brush", "falloff_weights", "apply_to_selection", "grow", "shrink", "select_region", "fill_region",
+    "grow_region", "estimate_normals", "REGION_BOUNDS",
     "smooth", "binarize", "Edit", "EditSession", "FALLOFFS", "BRUSH_MODES", "SELECTION_MODES",
 ]
 
 FALLOFFS = ("smooth", "linear", "constant")
 BRUSH_MODES = ("set", "add", "subtract", "erase", "smooth")
 SELECTION_MODES = ("set", "add", "subtract", "clear")
+REGION_BOUNDS = ("creases", "label edge", "creases + label edge")   # what stops grow_region
 
 Falloff = Literal["smooth", "linear", "constant"]
 BrushMode = Literal["set", "add", "subtract", "erase", "smooth"]
@@ -88,6 +92,7 @@ class PointIndex:
         self._distances: np.ndarray | None = None
         self._graph: csr_matrix | None = None
         self._spacing: float | None = None
+        self._normals: tuple[np.ndarray, np.ndarray] | None = None
         self._visible_cache: tuple[bytes, float, np.ndarray] | None = None
         self._lock = threading.Lock()
 
@@ -161,6 +166,20 @@ class PointIndex:
             self._graph = a
         return self._graph
 
+    @property
+    def normals(self) -> np.ndarray:
+        """(N, 3) unit surface normals (unsigned: a point cloud has no inside), by :func:`estimate_normals`."""
+        if self._normals is None:
+            self._normals = estimate_normals(self)
+        return self._normals[0]
+
+    @property
+    def curvature(self) -> np.ndarray:
+        """(N,) surface variation in [0, 1/3]: ~0 on a flat patch, large at creases and corners."""
+        if self._normals is None:
+            self._normals = estimate_normals(self)
+        return self._normals[1]
+
     def ball(self, center: int | np.ndarray | Sequence[float], radius: float) -> np.ndarray:
         """(M,) intp, sorted: the points at distance <= ``radius`` from ``center`` (a point index or a (3,) position)."""
         c = self.position(center)
@@ -203,6 +222,28 @@ def _points_of(points: "np.ndarray | PointIndex") -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {p.shape}")
     return p
+
+
+def estimate_normals(index: PointIndex) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of each point's neighbourhood (itself and its k nearest neighbours): (normals (N, 3), the eigenvector of
+    the smallest eigenvalue of the neighbourhood's covariance; curvature (N,), the surface variation
+    λ_min / (λ_0 + λ_1 + λ_2) of Pauly et al. 2002). Points with fewer than 2 neighbours get normal (0, 0, 1) and
+    curvature 0. Both arrays are read-only."""
+    nb = index.neighbors
+    n = index.n
+    if nb.shape[1] < 2:
+        normals, curv = np.tile([0.0, 0.0, 1.0], (n, 1)), np.zeros(n)
+    else:
+        hood = index.points[np.concatenate([np.arange(n)[:, None], nb], axis=1)]    # (N, k + 1, 3)
+        hood = hood - hood.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", hood, hood)
+        eigval, eigvec = np.linalg.eigh(cov)                                         # ascending eigenvalues
+        normals = eigvec[:, :, 0]
+        total = eigval.sum(axis=1)
+        curv = np.divide(np.clip(eigval[:, 0], 0.0, None), total, out=np.zeros(n), where=total > 0)
+    normals.setflags(write=False)
+    curv.setflags(write=False)
+    return normals, curv
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -371,6 +412,86 @@ def box_select(points: "np.ndarray | PointIndex", screen_min: Sequence[float], s
         else:
             sel &= visible_mask(points, camera.position, radius_factor=radius_factor)
     return sel
+
+
+def depth_visible(points: "np.ndarray | PointIndex", camera: Camera, *, splat: float,
+                  tolerance: float | None = None) -> np.ndarray:
+    """(N,) bool: the points drawn in front, as the viewer's depth test sees them. Each point is drawn as a disc of
+    diameter ``splat`` (the rendered point size, in the points' units; taken at the object's median depth); a point
+    is visible when no disc drawn over it lies more than ``tolerance`` (default ``splat``) nearer. On a surface seen
+    at a slant the depth changes across a disc: with a :class:`PointIndex` its normals widen each point's tolerance
+    by that change, so a slanted face is not hidden by itself. Unlike :func:`visible_mask` it keeps every point of a
+    front surface, so a dab paints the whole patch under the brush. O(N) on a screen grid of half-splat cells."""
+    screen, depth = project(points, camera)
+    front = np.flatnonzero(depth > 0)
+    out = np.zeros(depth.shape[0], dtype=bool)
+    if front.size == 0:
+        return out
+    if not splat > 0:
+        raise ValueError(f"splat must be > 0, got {splat}")
+    z = depth[front]
+    xy = screen[front] * [camera.aspect, 1.0]                   # square cells: u scaled to v's units
+    cell = float(splat) / (4 * np.median(z) * np.tan(camera.fov / 2))   # half the disc's diameter on screen
+    cell = max(cell, float(np.ptp(xy, axis=0).max()) / 1024)   # (a bounded grid)
+    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64) + 1
+    shape = tuple(ij.max(axis=0) + 2)
+    nearest = np.full(shape, np.inf)
+    np.minimum.at(nearest, (ij[:, 0], ij[:, 1]), z)
+    # A disc covers its cell and the 8 around it: take the nearest depth over each 3 x 3 block.
+    covered = nearest.copy()
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            covered[1:-1, 1:-1] = np.minimum(covered[1:-1, 1:-1], nearest[1 + di:shape[0] - 1 + di,
+                                                                          1 + dj:shape[1] - 1 + dj])
+    tol = np.full(z.shape, float(splat) if tolerance is None else float(tolerance))
+    if isinstance(points, PointIndex):
+        # Depth change across a disc's reach (0.75 splat) on a plane whose normal makes angle a with the view:
+        # reach · tan(a), capped at grazing angles.
+        view = points.points[front] - camera.position
+        cos = np.abs(np.einsum("ij,ij->i", points.normals[front], view)) / np.linalg.norm(view, axis=1)
+        tan = np.sqrt(np.clip(1.0 - cos ** 2, 0.0, 1.0)) / np.maximum(cos, 0.3)
+        tol += 0.75 * float(splat) * tan
+    out[front] = z <= covered[ij[:, 0], ij[:, 1]] + tol
+    return out
+
+
+def polygon_select(points: "np.ndarray | PointIndex", polygon: Sequence[Sequence[float]], *, camera: Camera,
+                   visible_only: bool = False, mask: np.ndarray | None = None,
+                   radius_factor: float = 100.0) -> np.ndarray:
+    """(N,) bool: the points in front of ``camera`` whose projection falls inside ``polygon`` — (M, 2) screen
+    vertices in :func:`project`'s normalised coordinates, in click order, closed implicitly (M >= 3; it may be
+    concave or cross itself: the even-odd rule decides). ``visible_only`` and ``mask`` as in :func:`box_select`."""
+    poly = np.asarray(polygon, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or poly.shape[0] < 3 or not np.isfinite(poly).all():
+        raise ValueError(f"a polygon needs at least 3 finite (u, v) vertices, got shape {poly.shape}")
+    screen, depth = project(points, camera)
+    sel = depth > 0
+    if mask is not None:
+        sel &= _bool_mask(mask, sel.shape[0])
+    ids = np.flatnonzero(sel)
+    inside = _inside_polygon(screen[ids], poly)
+    sel[:] = False
+    sel[ids[inside]] = True
+    if visible_only and sel.any():
+        if isinstance(points, PointIndex):
+            sel &= points.visible(camera, radius_factor=radius_factor)
+        else:
+            sel &= visible_mask(points, camera.position, radius_factor=radius_factor)
+    return sel
+
+
+def _inside_polygon(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """(P,) bool, even-odd rule: a horizontal ray from each point crosses the polygon's edges an odd number of
+    times. One pass per edge, vectorised over the points."""
+    x, y = xy[:, 0], xy[:, 1]
+    inside = np.zeros(xy.shape[0], dtype=bool)
+    for (x0, y0), (x1, y1) in zip(poly, np.roll(poly, -1, axis=0)):
+        if y0 == y1:
+            continue                                   # a horizontal edge is never crossed by a horizontal ray
+        straddles = (y0 > y) != (y1 > y)
+        x_cross = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+        inside ^= straddles & (x < x_cross)
+    return inside
 
 
 def visible_mask(points: "np.ndarray | PointIndex", viewpoint: "Camera | np.ndarray | Sequence[float]", *,
@@ -626,6 +747,54 @@ def fill_region(values: np.ndarray, index: PointIndex, seed: int, *, threshold: 
     """Bucket fill: set the :func:`select_region` of ``seed`` to ``value``. Returns (new values (N,), indices (M,))."""
     region = select_region(values, index, seed, threshold=threshold, mask=mask)
     return apply_to_selection(values, region, mode="set", value=value)
+
+
+def grow_region(index: PointIndex, seed: int, *, bound: str = "creases", max_angle: float = 30.0,
+                max_curvature: float = 0.01, values: np.ndarray | None = None, threshold: float = 0.5,
+                mask: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: region growing from ``seed`` over the kNN graph, stopped by ``bound``:
+
+    - "creases": a step i → j needs the normals of i and j within ``max_angle`` degrees, and the region does not
+      grow on from points whose :attr:`~PointIndex.curvature` exceeds ``max_curvature``. Both are needed: PCA
+      normals turn gradually across a sharp edge, so the angle test alone leaks around it, and the curvature of
+      points beside an edge depends on the sampling, so the curvature test alone leaks on dense scans. The crease
+      points are kept in the region; their far side is not;
+    - "label edge": the points on the seed's side of ``threshold`` in ``values`` (as :func:`select_region`);
+    - "creases + label edge": both.
+
+    ``mask`` (N,) bool restricts the region (e.g. to the visible points); an unmasked seed gives an empty region.
+    One breadth-first search over the graph's edges the rule keeps: O(edges)."""
+    if bound not in REGION_BOUNDS:
+        raise ValueError(f"unknown region bound {bound!r}; choose one of {', '.join(REGION_BOUNDS)}")
+    seed = int(seed)
+    if not 0 <= seed < index.n:
+        raise IndexError(f"seed {seed} is out of range for an object with {index.n} points")
+    allowed = _bool_mask(mask, index.n) if mask is not None else np.ones(index.n, dtype=bool)
+    if not allowed[seed]:
+        return np.zeros(index.n, dtype=bool)
+    a = index.graph.tocoo()
+    src, dst = a.row, a.col
+    keep = allowed[src] & allowed[dst]
+    if "label edge" in bound:
+        if values is None:
+            raise ValueError("a region bounded by the label edge needs the values")
+        side = _values_of(values, index.n) >= threshold
+        keep &= (side[src] == side[seed]) & (side[dst] == side[seed])
+    if "creases" in bound:
+        if not 0 <= max_angle <= 90:
+            raise ValueError(f"max_angle must be in [0, 90] degrees, got {max_angle}")
+        if not max_curvature >= 0:
+            raise ValueError(f"max_curvature must be >= 0, got {max_curvature}")
+        grows_on = index.curvature <= max_curvature
+        grows_on[seed] = True                        # a click on a crease still fills its side
+        nrm = index.normals
+        cos = np.abs(np.einsum("ij,ij->i", nrm[src], nrm[dst]))
+        keep &= grows_on[src] & (cos >= np.cos(np.radians(max_angle)) - 1e-12)
+    g = csr_matrix((np.ones(int(keep.sum()), dtype=np.float32), (src[keep], dst[keep])), shape=a.shape)
+    order = breadth_first_order(g, seed, directed=True, return_predecessors=False)
+    out = np.zeros(index.n, dtype=bool)
+    out[order] = True
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------------

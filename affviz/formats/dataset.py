@@ -1,6 +1,7 @@
 """``Dataset``: the one API over every format — indexing, tasks, and the single write path ``save_labels``."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections import OrderedDict
@@ -13,9 +14,20 @@ from affviz.core.errors import (AffvizError, LabelError, Problem, ReadOnlyError,
                                 UnknownSampleError, WriteError)
 from affviz.core.sample import Sample, Task
 from affviz.formats.base import Backend
-from affviz.store import Draft, Edit, Store
+from affviz.store import PENDING, WRITTEN, Draft, Edit, Store
 
 _CACHE_SIZE = 64
+_FILE_VALUES_SIZE = 256   # samples whose label values as the files held them are kept (to see outside changes)
+OUTSIDE = "outside affviz"  # the tool (and author) of a change found in the files that no affviz process journaled
+
+
+def _stat(path: Path) -> tuple | None:
+    """What tells a rewritten file apart (None: it does not exist)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_mtime_ns, st.st_size, st.st_ino)
 
 
 def _kept(exc: AffvizError) -> AffvizError:
@@ -61,6 +73,12 @@ class Dataset(Sequence):
         self._seen = -1                                   # the journal's newest id when _unsettled was computed
         self._unsettled: set[tuple[str, str]] = set()
         self._mine: set[int] = set()                      # ids of the edits this object journaled
+        # The files holding each sample's labels, as they were when the backend read them: a file another program
+        # rewrote since is noticed (``refresh``) before its samples are shown or edited.
+        self._files: dict[str, list[Path]] = {}
+        self._marks: dict[Path, tuple | None] = {}
+        self._file_values: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._mark_all()
         if self._store.journal_error is not None:
             backend.problems.append(Problem(self._store.journal_error.problem, file=self._store.journal_error.file,
                                             fix=self._store.journal_error.fix))
@@ -115,6 +133,7 @@ class Dataset(Sequence):
             raise UnknownSampleError(f"no sample {sample_id!r}", file=self.root,
                                      fix="see Dataset.ids for the sample ids")
         with self._lock:
+            self._follow_files([sample_id])
             self._follow_journal()
             if sample_id in self._cache:
                 self._cache.move_to_end(sample_id)
@@ -122,6 +141,10 @@ class Dataset(Sequence):
             s = self._backend.read_sample(sample_id)
             s.points = _frozen(s.points.astype(np.float32, copy=False))
             s.labels = {a: _frozen(v) for a, v in s.labels.items()}
+            self._file_values[sample_id] = dict(s.labels)
+            self._file_values.move_to_end(sample_id)
+            if len(self._file_values) > _FILE_VALUES_SIZE:
+                self._file_values.popitem(last=False)
             affs = [aff for sid, aff in self._unsettled if sid == sample_id]
             if affs:
                 for aff, (_, values) in self._store.journal.newest(sample_id, affs).items():
@@ -142,6 +165,94 @@ class Dataset(Sequence):
             self._unsettled = {k for k in journal.unsettled(self._files_at) if k[0] in self._index}
             self._seen = newest
             self._cache.clear()  # not just one id: derived samples (e.g. rotated copies) share labels
+
+    # --- files changed on disk ----------------------------------------------------------------------------
+    def _files_of(self, sample_id: str) -> list[Path]:
+        if sample_id not in self._files:
+            aff = self._backend.affordances[0] if self._backend.affordances else ""
+            try:
+                self._files[sample_id] = list(self._backend.target_files(sample_id, aff))
+            except Exception:  # noqa: BLE001 — a read-only format may not say: nothing to watch
+                self._files[sample_id] = []
+        return self._files[sample_id]
+
+    def _mark_all(self) -> None:
+        """Remember every label file as it is now (called when the backend has just read them)."""
+        self._files.clear()
+        self._marks = {p: _stat(p) for sid in self._ids for p in self._files_of(sid)}
+
+    def _remark(self, sample_ids) -> None:
+        for sid in sample_ids:
+            for p in self._files_of(sid):
+                self._marks[p] = _stat(p)
+
+    def _moved_files(self, sample_ids) -> bool:
+        return any(_stat(p) != self._marks.get(p) for sid in sample_ids for p in self._files_of(sid))
+
+    def refresh(self, sample_ids: Sequence[str] | None = None) -> list[str]:
+        """Notice what changed outside this object: label files of these samples (all, with None) that another
+        program rewrote are read again, and each channel whose values they changed becomes a journaled edit (tool
+        and author ``"outside affviz"``, status written), so it has a version: a save begun from the old values is
+        refused as a conflict, and History can undo it. ``sample()`` does this for the sample it returns; edits of
+        other affviz processes are followed through the journal. Returns those of ``sample_ids`` whose files had
+        changed."""
+        with self._lock:
+            asked = self._ids if sample_ids is None else [sid for sid in sample_ids if sid in self._index]
+            moved = [sid for sid in asked if self._moved_files([sid])]
+            if moved:
+                self._follow_files(moved)
+            return moved
+
+    def _follow_files(self, sample_ids, *, locked: bool = False) -> bool:
+        if self._reopen is None or not self._moved_files(sample_ids):
+            return False
+        journal = self._store.journal
+        record = journal is not None and not journal.read_only
+        if locked:
+            self._adopt_files(record)
+        else:   # the write lock: no affviz writer is half-way, and two processes do not both record one change
+            with (self._store.write_lock() if record else self._store.read_lock()):
+                self._adopt_files(record)
+        return True
+
+    def _adopt_files(self, record: bool) -> None:
+        """Read the files again (under the dataset's lock) and journal the channels an outside program changed."""
+        moved = {p for p, mark in self._marks.items() if _stat(p) != mark}
+        self._reload_backend()
+        journal = self._store.journal
+        if not record or journal is None:
+            self._files_at = journal.max_id() if journal is not None else 0
+            self._seen = -1
+            return
+        for sid in [sid for sid in self._ids if moved & set(self._files_of(sid))]:
+            self._record_outside(sid, journal)
+        self._files_at, self._seen = journal.max_id(), -1
+
+    def _record_outside(self, sid: str, journal) -> None:
+        """Journal the channels of ``sid`` whose values in the files are neither what this object read there
+        before nor the journal's newest (which another affviz process wrote)."""
+        before_files = self._file_values.pop(sid, None)
+        try:
+            now = {a: np.asarray(v, np.float32) for a, v in self._backend.read_sample(sid).labels.items()}
+        except AffvizError:
+            return
+        newest = journal.newest(sid, list(now))
+        waiting = {e.affordance for e in journal.edits(sid, status=PENDING)}
+        for aff, values in now.items():
+            if aff in newest:
+                current = newest[aff][1]
+                if before_files is not None and aff in before_files and np.array_equal(before_files[aff], values):
+                    continue    # the files did not change for this channel (it may have a pending edit)
+                if before_files is None and aff in waiting:
+                    continue    # its newest edit is not in the files yet: the files cannot tell an outside change
+            elif before_files is not None and aff in before_files:
+                current = np.asarray(before_files[aff], np.float32)
+            else:
+                continue        # never read here: nothing here was based on it
+            if current.shape == values.shape and np.array_equal(current, values):
+                continue
+            journal.append(sid, aff, current, values, author=OUTSIDE, tool=OUTSIDE, status=WRITTEN,
+                           note="the dataset's files were changed on disk by another program")
 
     def split_of(self, sample_id: str) -> str:
         return self._backend.sample_split(sample_id)
@@ -171,9 +282,21 @@ class Dataset(Sequence):
                                      fix=f"use one of {', '.join(self._backend.affordances)}")
 
     def label_version(self, sample_id: str, affordance: str) -> int:
-        """The version of one label channel: the id of its newest journaled edit, 0 if never edited here."""
+        """The journal id of one channel's newest edit (0 if never edited): what ``expected_version`` takes.
+        ``channel_version`` gives the channel's own version number (1, 2, 3 ...) that the viewer shows."""
         journal = self._store.journal
         return journal.latest_id(sample_id, self.resolve_affordance(affordance)) if journal is not None else 0
+
+    def channel_version(self, sample_id: str, affordance: str) -> int:
+        """One channel's version: how many journaled edits it has had (0: as first opened)."""
+        return len(self.channel_history(sample_id, affordance))
+
+    def channel_history(self, sample_id: str, affordance: str) -> list[Edit]:
+        """The edits of one channel, oldest first, each with its ``version`` (1, 2, 3 ...) and journal ``id``."""
+        journal = self._store.journal
+        if journal is None:
+            return []
+        return journal.channel_edits(sample_id, self.resolve_affordance(affordance))
 
     def save_labels(self, sample_id: str, affordance: str, values, *, author: str | None = None,
                     note: str | None = None, tool: str | None = None, write: bool = True,
@@ -205,6 +328,7 @@ class Dataset(Sequence):
                                   note=note, tool=tool, reverts=reverts, expected_version=expected_version,
                                   conflict_file=self.root)
             self._mine.add(edit.id)
+            edit = dataclasses.replace(edit, version=journal.version_of(edit.id))
         if write:
             self._flush(key=(sample_id, aff))
         return edit
@@ -251,11 +375,16 @@ class Dataset(Sequence):
                 return
             try:
                 with self._store.write_lock():
+                    # Another program rewrote a file since it was read: read it again first (its other entries
+                    # are kept), with its changes journaled; then the edits written are on top of them.
+                    waiting = {sid for sid, _ in journal.pending() if sid in self._index}
+                    self._follow_files(waiting, locked=True)
                     upto = journal.max_id()
                     if self._reopen is not None and journal.written_since(self._files_at):
                         self._reload_backend()
                     pending = {k: v for k, v in journal.pending(upto=upto).items() if k[0] in self._index}
                     errors = self._write(pending, journal)
+                    self._remark({sid for sid, _ in pending})
                     self._files_at, self._seen = upto, -1
             except WriteError as exc:
                 raise _kept(exc) from exc
@@ -288,13 +417,16 @@ class Dataset(Sequence):
 
     def _reload_backend(self) -> None:
         """Another process rewrote files since this one read them: read them again (under the write lock)."""
+        marks = {p: _stat(p) for p in self._marks}   # before reading: a change while it reads is seen next time
         backend = self._reopen()
         ids = list(backend.sample_ids())
         if ids != self._ids:
             raise WriteError(f"the dataset's files changed on disk since it was opened ({len(ids)} samples now, "
-                             f"{len(self._ids)} then)", file=self.root, fix="open the dataset again and save")
+                             f"{len(self._ids)} then)", file=self.root, fix="open the dataset again")
         self._backend = backend
         self._cache.clear()
+        self._files.clear()
+        self._marks = {p: marks[p] if p in marks else _stat(p) for sid in self._ids for p in self._files_of(sid)}
 
     def drop_pending(self, edit_ids: list[int] | None = None) -> list[int]:
         """Set pending edits aside (all, or these ids): they will not be written, and stay in the journal
@@ -344,19 +476,65 @@ class Dataset(Sequence):
         return journal.values(edit_id)
 
     def revert(self, edit_id: int, *, to: str = "before", author: str | None = None, note: str | None = None,
-               write: bool = True) -> Edit:
-        """Undo a journaled edit as a new edit: restore the channel as it was ``before`` it (or as it was ``after`` it).
-
-        A channel that did not exist before the edit is reverted to all zeros.
+               write: bool = True, expected_version: int | None = None) -> Edit:
+        """**Undo edit #N**, as a new edit: the channel gets the values it had just before edit ``edit_id`` (with
+        ``to="after"``: the values just after it — the same as ``restore``). ``author`` and ``note`` are journaled
+        with it (the note says what was done). A channel that did not exist before the edit becomes all zeros.
+        ``expected_version``: as in ``save_labels``.
         """
+        if to not in ("before", "after"):
+            raise AffvizError(f"revert(to={to!r}): use to='before' (undo the edit) or to='after' (restore it)")
         journal = self._store.journal
         edit = journal.get(edit_id) if journal is not None else None
         if edit is None:
             raise AffvizError(f"no edit #{edit_id} in the journal", file=self.root)
         before, after = journal.values(edit_id)
-        values = after if to == "after" else (before if before is not None else np.zeros_like(after))
+        version = journal.version_of(edit_id)
+        if to == "after":
+            values, what = after, f"restore the state after edit #{edit_id} (version {version})"
+        else:
+            values = before if before is not None else np.zeros_like(after)
+            what = f"undo edit #{edit_id} (back to version {version - 1})"
         return self._save(edit.sample_id, edit.affordance, values, author=author, write=write, reverts=edit_id,
-                          note=note or f"revert #{edit_id} to {to}", tool="revert")
+                          note=f"{what}; {note}" if note else what, tool="restore" if to == "after" else "undo",
+                          expected_version=expected_version)
+
+    def restore(self, edit_id: int, *, author: str | None = None, note: str | None = None, write: bool = True,
+                expected_version: int | None = None) -> Edit:
+        """**Restore the state after edit #N**, as a new edit (what the viewer's *Restore this version* does)."""
+        return self.revert(edit_id, to="after", author=author, note=note, write=write,
+                           expected_version=expected_version)
+
+    def restore_original(self, sample_id: str, affordance: str, *, author: str | None = None,
+                         note: str | None = None, write: bool = True, expected_version: int | None = None) -> Edit:
+        """**Restore the original** (as first opened, before the channel's first journaled edit), as a new edit."""
+        edits = self.channel_history(sample_id, affordance)
+        if not edits:
+            raise AffvizError(f"the {affordance!r} labels of {sample_id!r} have no journaled edit: they are the "
+                              "original", file=self.root)
+        before, after = self._store.journal.values(edits[0].id)
+        what = "restore the original (as first opened)"
+        return self._save(sample_id, edits[0].affordance, before if before is not None else np.zeros_like(after),
+                          author=author, write=write, reverts=edits[0].id, tool="restore",
+                          note=f"{what}; {note}" if note else what, expected_version=expected_version)
+
+    # --- vocabulary ------------------------------------------------------------------------------------------
+    def add_affordance(self, name: str) -> str:
+        """Add an affordance name to the dataset's vocabulary, so its samples can be labelled for it. Only the
+        native format stores one (the ``affordances`` list of ``affviz.json``); the official formats have a fixed
+        list and refuse with ReadOnlyError saying so. Returns the name as stored (canonical spelling)."""
+        add = getattr(self._backend, "add_affordance", None)
+        if add is None:
+            names = ", ".join(self._backend.affordances)
+            raise ReadOnlyError(f"the {self.format} format has a fixed list of affordances ({names}); its files "
+                                "cannot hold another one", file=self.root,
+                                fix="label new affordances in a native affviz dataset (a folder with affviz.json)")
+        with self._lock:
+            self._follow_files(self._ids[:1])
+            with self._store.write_lock():
+                stored = add(name, self._store)
+                self._remark(self._ids)
+        return stored
 
     def check_writable(self, sample_id: str, affordance: str) -> None:
         """Raise ReadOnlyError (what and why) if ``save_labels`` of this channel would be refused; writes nothing."""

@@ -48,6 +48,7 @@ MESH_SUFFIXES = frozenset({".obj", ".glb", ".gltf", ".ply", ".stl", ".off"})
 SCAN_SUFFIXES = (POINT_SUFFIXES | MESH_SUFFIXES) - {".txt"}
 
 _MESH_FIX = "re-export it as OBJ, GLB or PLY, or give the sample a points file"
+_AFF_NAME = re.compile(r"[a-z0-9][a-z0-9_\-]*")
 
 
 # --- small helpers -----------------------------------------------------------------------------------------
@@ -717,6 +718,25 @@ class NativeBackend(Backend):
                 for key, arr in todo.items():  # new channels, compressed like the rest of the file
                     out.writestr(f"{key}.npy", _npy_bytes(arr), compress_type=compress)
         return write
+
+    def add_affordance(self, name: str, store: Store) -> str:
+        """Add ``name`` to the manifest's ``affordances`` list (written at once; a plain folder gets its manifest).
+        Returns the stored name; a name already there is returned as it is."""
+        if not isinstance(name, str) or not name.strip():
+            raise LabelError("give an affordance name (e.g. 'hang')")
+        aff = re.sub(r"\s+", "_", _aff_name(name))
+        if len(aff) > 64 or not _AFF_NAME.fullmatch(aff):
+            raise LabelError(f"{name.strip()[:80]!r} is not an affordance name: use letters, digits, '_' and '-' "
+                             "(at most 64 characters)", fix="e.g. 'hang' or 'wrap_grasp'")
+        if aff in self.affordances:
+            return aff
+        declared = self._manifest.get("affordances")
+        if not isinstance(declared, list):   # until now the vocabulary was implied: write it out, with the new name
+            self._manifest["affordances"] = declared = list(self.affordances)
+        declared.append(aff)
+        self._write_manifest(store)
+        self.affordances.append(aff)
+        return aff
 
     def write_labels(self, changes: Changes, store: Store) -> None:
         for sid, channels in changes.items():  # journal replays reach here without Dataset's check

@@ -71,7 +71,11 @@ CREATE TABLE IF NOT EXISTS drafts (
 
 @dataclass(frozen=True)
 class Edit:
-    """One journaled label edit (values are fetched with ``Journal.values``)."""
+    """One journaled label edit (values are fetched with ``Journal.values``).
+
+    ``id`` numbers every edit of the dataset (any channel); ``version`` numbers the edits of its own channel
+    (sample, affordance): 1 for the first, 2 for the next ... (0 is the channel as first opened). It is filled by
+    ``Journal.channel_edits`` / ``Journal.version_of`` and None where not asked for."""
 
     id: int
     time: float
@@ -83,6 +87,7 @@ class Edit:
     num_points: int
     status: str
     reverts: int | None
+    version: int | None = None
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -220,12 +225,13 @@ class Journal:
     def append(self, sample_id: str, affordance: str, before: np.ndarray | None, after: np.ndarray, *,
                author: str | None = None, note: str | None = None, tool: str | None = None,
                reverts: int | None = None, expected_version: int | None = None,
-               conflict_file: Path | None = None) -> Edit:
+               conflict_file: Path | None = None, status: str = PENDING) -> Edit:
         """Durably record one edit (status pending) and return it. ``before``: the values in the dataset files,
         used where the channel has no edit yet (else its newest edit's values are the ``before``).
 
         ``expected_version``: refuse with ConflictError unless the channel's newest edit is still that one; the check
-        and the append are one write transaction (``BEGIN IMMEDIATE``), so two processes cannot both pass it."""
+        and the append are one write transaction (``BEGIN IMMEDIATE``), so two processes cannot both pass it.
+        ``status`` WRITTEN records a change the dataset's files hold already (one made outside affviz)."""
         now = time.time()
         with self._lock:
             self._run("BEGIN IMMEDIATE", write=True)
@@ -244,14 +250,14 @@ class Journal:
                     "INSERT INTO edits (time, author, note, tool, sample_id, affordance, num_points, before, after,"
                     " status, reverts) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (now, author, note, tool, sample_id, affordance, int(after.shape[0]), _pack(before),
-                     _pack(after), PENDING, reverts), write=True)
+                     _pack(after), status, reverts), write=True)
                 edit_id = cur.lastrowid
                 self._run("COMMIT", write=True)
             except BaseException:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
                 raise
-        return Edit(edit_id, now, author, note, tool, sample_id, affordance, int(after.shape[0]), PENDING, reverts)
+        return Edit(edit_id, now, author, note, tool, sample_id, affordance, int(after.shape[0]), status, reverts)
 
     def mark_written(self, edit_ids: list[int]) -> None:
         self._mark(edit_ids, WRITTEN)
@@ -318,6 +324,22 @@ class Journal:
         with self._lock:
             rows = self._run(sql + " ORDER BY id", tuple(args)).fetchall()
         return [Edit(*r) for r in rows]
+
+    def channel_edits(self, sample_id: str, affordance: str) -> list[Edit]:
+        """Every edit of one channel, oldest first, each with its per-channel ``version`` (1, 2, 3 ...)."""
+        with self._lock:
+            rows = self._run(f"SELECT {_COLUMNS} FROM edits WHERE sample_id = ? AND affordance = ? ORDER BY id",
+                             (sample_id, affordance)).fetchall()
+        return [Edit(*r, version=k) for k, r in enumerate(rows, start=1)]
+
+    def version_of(self, edit_id: int) -> int:
+        """The per-channel version an edit made (its rank among its channel's edits); 0 for no edit (``edit_id`` 0)."""
+        if not edit_id:
+            return 0
+        with self._lock:
+            row = self._run("SELECT COUNT(*) FROM edits e JOIN edits x ON x.sample_id = e.sample_id AND "
+                            "x.affordance = e.affordance AND x.id <= e.id WHERE e.id = ?", (edit_id,)).fetchone()
+        return int(row[0])
 
     def get(self, edit_id: int) -> Edit | None:
         with self._lock:

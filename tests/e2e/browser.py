@@ -2,7 +2,8 @@
 
 ``AffvizServer`` starts ``python -m affviz serve`` and reads its URL; ``AffvizPage`` opens a tab, closes the software
 WebGL toast, waits for the first sample, and gives screenshots of the 3D canvas as arrays. Panes are found in the
-pixels: the row of objects is a horizontal band of non-background pixels under the labels, split by empty columns.
+pixels: each object is a connected group of drawn pixels (not text, not a colour bar, not a picture), the panes in
+grid order (row by row, left to right).
 """
 from __future__ import annotations
 
@@ -119,34 +120,73 @@ def drawn(img: np.ndarray) -> np.ndarray:
     return (np.abs(img.astype(np.int16) - bg).max(axis=2) > BG_TOL)
 
 
-def find_panes(img: np.ndarray, *, pad: int = 4) -> list[Box]:
-    """Boxes around each object of the pane row, left to right.
+def _pane_blobs(img: np.ndarray) -> list[tuple[int, int, int, int, int]]:
+    """Connected groups of drawn pixels that are objects: (x0, y0, x1, y1, pixel count), x1 / y1 exclusive.
 
-    The row is the horizontal band with the most drawn pixels (labels sit above it, apart); inside the band the
-    objects are separated by empty columns.
-    """
+    Left out: text (titles, captions: mostly near-black pixels), legends (colour bars: wide and short) and pictures
+    (an interaction image: a filled rectangle). Sparse points are joined by a small dilation; stray bits beside a
+    large object are joined to it."""
+    from scipy import ndimage
+
     mask = drawn(img)
-    rows = _runs(mask.sum(axis=1) >= 2, gap=3)
-    if not rows:
-        return []
-    y0, y1 = max(rows, key=lambda r: mask[r[0]:r[1]].sum())
-    cols = mask[y0:y1].sum(axis=0)
-    runs = _runs(cols >= 1, gap=8)
-    mass = [int(cols[a:b].sum()) for a, b in runs]
-    if not runs:
-        return []
-    # A few stray points beside an object make small runs: join them to the nearest object, or drop them.
-    big = [i for i, m in enumerate(mass) if m >= 0.04 * max(mass)]
-    spans = {i: list(runs[i]) for i in big}
-    for i, (a, b) in enumerate(runs):
-        if i in spans:
+    dark = img.astype(np.int16).max(axis=2) < 110
+    lab, _ = ndimage.label(ndimage.binary_dilation(mask, iterations=3))
+    found = []
+    for i, sl in enumerate(ndimage.find_objects(lab), 1):
+        own = (lab[sl] == i) & mask[sl]
+        count = int(own.sum())
+        ys, xs = np.nonzero(own)
+        if count == 0:
             continue
-        j = min(big, key=lambda k: min(abs(a - runs[k][1]), abs(runs[k][0] - b)))
-        if min(abs(a - runs[j][1]), abs(runs[j][0] - b)) < 0.25 * (runs[j][1] - runs[j][0]):
-            spans[j] = [min(spans[j][0], a), max(spans[j][1], b)]
-    runs = [tuple(spans[i]) for i in sorted(spans)]
-    h, w = mask.shape
-    return [Box(max(0, a - pad), max(0, y0 - pad), min(w, b + pad), min(h, y1 + pad)) for a, b in runs]
+        x0, x1, y0, y1 = sl[1].start + xs.min(), sl[1].start + xs.max() + 1, sl[0].start + ys.min(), sl[0].start + ys.max() + 1
+        w, h = x1 - x0, y1 - y0
+        if dark[sl][own].mean() > 0.25:                      # text
+            continue
+        if h <= 24 and w >= 4 * h:                            # a colour bar
+            continue
+        if count >= 0.995 * w * h and w * h >= 100:           # a picture (round points never fill their box)
+            continue
+        found.append((int(x0), int(y0), int(x1), int(y1), count))
+    if not found:
+        return []
+    biggest = max(f[4] for f in found)
+    big = [f for f in found if f[4] >= 0.04 * biggest]
+    joined = [list(f) for f in big]
+    for f in found:
+        if f in big:
+            continue
+        def gap(b):
+            return max(b[0] - f[2], f[0] - b[2], b[1] - f[3], f[1] - b[3], 0)
+        j = min(range(len(joined)), key=lambda k: gap(joined[k]))
+        b = joined[j]
+        if gap(b) < 0.25 * max(b[2] - b[0], b[3] - b[1]):
+            joined[j] = [min(b[0], f[0]), min(b[1], f[1]), max(b[2], f[2]), max(b[3], f[3]), b[4] + f[4]]
+    return [tuple(b) for b in joined]
+
+
+def find_panes(img: np.ndarray, *, pad: int = 4) -> list[Box]:
+    """Boxes around each pane's object, in pane order: row by row (top to bottom), left to right in a row — for
+    a single row, left to right as before. Titles, legends and pictures are not objects."""
+    blobs = _pane_blobs(img)
+    if not blobs:
+        return []
+    # Rows: objects whose vertical extents overlap by more than half the smaller one are in one row.
+    blobs.sort(key=lambda b: (b[1] + b[3]) / 2)
+    rows: list[list] = []
+    for b in blobs:
+        for row in rows:
+            r0, r1 = min(x[1] for x in row), max(x[3] for x in row)
+            if min(r1, b[3]) - max(r0, b[1]) > 0.5 * min(r1 - r0, b[3] - b[1]):
+                row.append(b)
+                break
+        else:
+            rows.append([b])
+    h, w = img.shape[:2]
+    out = []
+    for row in rows:
+        for x0, y0, x1, y1, _ in sorted(row):
+            out.append(Box(max(0, x0 - pad), max(0, y0 - pad), min(w, x1 + pad), min(h, y1 + 2)))
+    return out
 
 
 def changed(a: np.ndarray, b: np.ndarray, box: Box | None = None) -> int:

@@ -285,10 +285,10 @@ def test_two_tabs_a_save_refreshes_the_other_and_a_stale_save_is_refused(laso_co
     b.field("Journaled edit").click()
     options = b.page.get_by_role("option").all_inner_texts()
     assert [o.split(" · ")[3].split(" (via ")[0] for o in options[:3]] == ["ben", "ana", "ana"], options
-    # "Revert to this" on ana's second save brings her labels back (as a new edit), in the files too.
+    # "Restore this version" on ana's second save brings her labels back (as a new edit), in the files too.
     b.page.get_by_role("option", name=options[1], exact=True).click()
-    b.click("Revert to this")
-    b.notification("Reverted").wait_for(timeout=20000)
+    b.click("Restore this version")
+    b.notification("Restored").wait_for(timeout=20000)
     np.testing.assert_array_equal(values_by_pickle(root, sid, aff), saved_by_a)
 
 
