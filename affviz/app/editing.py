@@ -1129,10 +1129,9 @@ class EditPanel:
             e = 0.02 * self.ctl.index.size
             segs = np.array([[pts[0] - [e, 0, 0], pts[0] + [e, 0, 0]], [pts[0] - [0, 0, e], pts[0] + [0, 0, e]],
                              [pts[0] - [0, e, 0], pts[0] + [0, e, 0]]], dtype=np.float32)
-        position, wxyz = self._gt_pose()
+        # Under the GT object's frame (corners are in its coordinates): the outline follows the pane on an orbit.
         self._poly_node = self.client.scene.add_line_segments(
-            "/edit/polygon", segs, CURSOR_COLOR, thickness=2.0, thickness_units="screen",
-            position=tuple(position), wxyz=tuple(wxyz))
+            self._gt_node("edit_polygon"), segs, CURSOR_COLOR, thickness=2.0, thickness_units="screen")
 
     # --- hotkeys -------------------------------------------------------------------------------------------
     def _set_mode(self, mode: str) -> None:

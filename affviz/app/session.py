@@ -496,7 +496,7 @@ class Session:
         s = self.sample
         labelled = ", ".join(md_escape(a) for a in s.labelled_affordances()) or "none"
         found = self.find.value.strip() if self.group is None else ""
-        where = (f" · from the metrics" if self.group is not None else
+        where = (" · from the metrics" if self.group is not None else
                  f" · ids containing {md_code(found)}" if found and all(found.lower() in i.lower() for i in self.ids)
                  else "")
         score = self.app.tables.score_text(self.sort.value, (s.id, self.aff.value))
