@@ -407,11 +407,15 @@ def box_select(points: "np.ndarray | PointIndex", screen_min: Sequence[float], s
     if mask is not None:
         sel &= _bool_mask(mask, sel.shape[0])
     if visible_only and sel.any():
-        if isinstance(points, PointIndex):
-            sel &= points.visible(camera, radius_factor=radius_factor)
-        else:
-            sel &= visible_mask(points, camera.position, radius_factor=radius_factor)
+        sel &= _visible(points, camera, radius_factor)
     return sel
+
+
+def _visible(points: "np.ndarray | PointIndex", camera: Camera, radius_factor: float) -> np.ndarray:
+    """The selections' visibility test: cached on a PointIndex, else computed for these points."""
+    if isinstance(points, PointIndex):
+        return points.visible(camera, radius_factor=radius_factor)
+    return visible_mask(points, camera.position, radius_factor=radius_factor)
 
 
 def depth_visible(points: "np.ndarray | PointIndex", camera: Camera, *, splat: float,
@@ -473,10 +477,7 @@ def polygon_select(points: "np.ndarray | PointIndex", polygon: Sequence[Sequence
     sel[:] = False
     sel[ids[inside]] = True
     if visible_only and sel.any():
-        if isinstance(points, PointIndex):
-            sel &= points.visible(camera, radius_factor=radius_factor)
-        else:
-            sel &= visible_mask(points, camera.position, radius_factor=radius_factor)
+        sel &= _visible(points, camera, radius_factor)
     return sel
 
 

@@ -113,3 +113,20 @@ def open_page(browser):
         new = server.tracebacks()[before:]
         assert not new, "the server printed a traceback:\n" + "\n".join(new)
 
+
+@pytest.fixture
+def serve():
+    """``serve(root, *args, models=(QUESTION_MODEL,))``: an ``affviz serve`` of the test's own, stopped after the test
+    (no traceback allowed)."""
+    running: list[AffvizServer] = []
+
+    def start(root: Path, *args: str, models=(QUESTION_MODEL,)) -> AffvizServer:
+        s = AffvizServer(root, list(models), extra_args=tuple(args))
+        running.append(s)
+        return s
+
+    yield start
+    for s in running:
+        tracebacks = s.tracebacks()
+        s.stop()
+        assert not tracebacks, "the server printed a traceback:\n" + "\n".join(tracebacks)

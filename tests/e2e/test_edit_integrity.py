@@ -18,7 +18,7 @@ import pytest
 
 from tests.e2e.browser import REPO
 from tests.e2e.test_editing import (GT, centre, click_at, current, dialog, laso_copy, original,  # noqa: F401
-                                    ringless_changes, serve, start_editing, values_by_pickle, wait_recolour,
+                                    ringless_changes, start_editing, values_by_pickle, wait_recolour,
                                     wait_status)
 
 

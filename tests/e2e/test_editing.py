@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.e2e.browser import REPO, AffvizPage, AffvizServer, changed
-from tests.e2e.conftest import QUESTION_MODEL
+from tests.e2e.browser import REPO, AffvizPage, changed
 from tests.fixtures import laso as fx_laso
 from tests.plugin_models import QuestionModel
 
@@ -35,22 +34,6 @@ def laso_copy(tmp_path) -> tuple[Path, dict]:
     root = tmp_path / "laso"
     return root, fx_laso.make_laso(root)
 
-
-@pytest.fixture
-def serve():
-    """``serve(root, *args)``: an ``affviz serve`` of its own, stopped after the test (no traceback allowed)."""
-    running: list[AffvizServer] = []
-
-    def start(root: Path, *args: str) -> AffvizServer:
-        s = AffvizServer(root, [QUESTION_MODEL], extra_args=tuple(args))
-        running.append(s)
-        return s
-
-    yield start
-    for s in running:
-        tracebacks = s.tracebacks()
-        s.stop()
-        assert not tracebacks, "the server printed a traceback:\n" + "\n".join(tracebacks)
 
 
 # --- helpers -----------------------------------------------------------------------------------------------

@@ -32,23 +32,6 @@ FRONT = 5          # box_surface's face at z = max
 
 
 # --- fixtures ----------------------------------------------------------------------------------------------
-@pytest.fixture
-def serve():
-    from tests.e2e.browser import AffvizServer
-
-    running = []
-
-    def start(root: Path, models=(QUESTION_MODEL,), *args: str):
-        s = AffvizServer(root, list(models), extra_args=tuple(args))
-        running.append(s)
-        return s
-
-    yield start
-    for s in running:
-        tracebacks = s.tracebacks()
-        s.stop()
-        assert not tracebacks, "the server printed a traceback:\n" + "\n".join(tracebacks)
-
 
 @pytest.fixture
 def boxes(tmp_path) -> tuple[Path, dict[str, np.ndarray]]:
@@ -387,7 +370,8 @@ def val_predictions(laso_dir, tmp_path_factory) -> Path:
 
 
 def test_panes_that_cannot_answer_say_why(laso_dir, val_predictions, serve, open_page):
-    server = serve(laso_dir, (QUESTION_MODEL, COLOUR_MODEL, str(val_predictions), "tests.e2e.labelling_models:broken"))
+    server = serve(laso_dir, models=(QUESTION_MODEL, COLOUR_MODEL, str(val_predictions),
+                                    "tests.e2e.labelling_models:broken"))
     page = open_page(server)
     for _ in range(12):                                        # a sample outside the val split
         if "split **val**" not in page.sample_text() and "split val" not in page.sample_text():
