@@ -28,13 +28,15 @@ MAX_VALUE = 400          # longer values in a typed address are dropped, not sho
 # a string), hence ``window.``. viser's client rewrites the address when it connects, percent-decoding every value
 # (``a%26b`` becomes ``a&b``), so the first report of a page reads the address it was opened with (its navigation
 # entry) and a later one (a reconnect) the last address written here (``window.__affvizView``); a '#' that
-# rewrite made of a value is dropped.
+# rewrite made of a value is dropped. Every report of one tab carries the address read at its first report
+# (``window.__affvizOpened[report]``): reports travel on parallel connections, and the one the server takes (the
+# first to arrive) must not be an address this tab wrote since, or the view would jump back to it.
 _HANDLER = (
     "this.onerror=null;var v=JSON.parse(this.getAttribute('data-affviz'));"
-    "if(v.report){var n=window.performance.getEntriesByType('navigation')[0];"
-    "var a=window.__affvizView||(n&&n.name)||window.location.href;"
-    "window.fetch(v.report+encodeURIComponent(new window.URL(a).search),{credentials:'same-origin'})"
-    ".catch(function(){});}"
+    "if(v.report){var o=window.__affvizOpened=window.__affvizOpened||{};"
+    "if(!(v.report in o)){var n=window.performance.getEntriesByType('navigation')[0];"
+    "o[v.report]=new window.URL(window.__affvizView||(n&&n.name)||window.location.href).search;}"
+    "window.fetch(v.report+encodeURIComponent(o[v.report]),{credentials:'same-origin'}).catch(function(){});}"
     "if(v.pairs){var u=new window.URL(window.location.href);v.keys.forEach(function(k){u.searchParams.delete(k);});"
     "v.pairs.forEach(function(p){u.searchParams.append(p[0],p[1]);});u.hash='';"
     "window.__affvizView=u.toString();window.history.replaceState(window.history.state,'',u.toString());}"

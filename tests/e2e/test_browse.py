@@ -54,7 +54,7 @@ def truth(demo_copy):
     auc: dict[tuple[str, str], list[float]] = {}
     for r in per_task.values():
         auc.setdefault((r["sample_id"], r["affordance"]), []).append(r["auc"])
-    pair_auc = {k: float(np.nanmean(v)) for k, v in auc.items()}
+    pair_auc = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in auc.items()}
     return {"ds": ds, "rows": list(per_task.values()), "auc": pair_auc}
 
 
@@ -253,6 +253,36 @@ def test_reload_restores_sample_affordance_split_and_panes(server, open_page):
     page.page.wait_for_selector("canvas")
     page.close_toast()
     _assert_view(page, sid, position)
+
+
+def test_every_report_of_a_tab_carries_the_address_it_was_opened_with(server, browser):
+    """Reports travel on parallel connections and the server takes the first to arrive: were a later one to carry
+    an address the tab wrote since, a late arrival would send the view back there (a CI failure of the reload
+    test). Here the reports are held back, so every step asks again; each must name the opened address."""
+    from affviz.app.access import PAGE_REPORT_PATH
+
+    context = browser.new_context(viewport={"width": 1280, "height": 640})
+    reports: list[str] = []
+
+    def hold_back(route):
+        reports.append(query_of(route.request.url)["q"][-1])
+        route.abort()
+
+    try:
+        context.route(re.compile(re.escape(PAGE_REPORT_PATH) + r"\?"), hold_back)
+        tab = tab_at(context, server, server.url + "/?fixedDpr=1")
+        wait_facts(tab, r"Sample 1 of \d+")
+        next_sample(tab)
+        sid = next_sample(tab)
+        wait_url(tab, sample=sid)
+        assert len(reports) >= 3, reports
+        assert set(reports) == {"?fixedDpr=1"}, reports
+        context.unroute_all()
+        next_sample(tab, key="p")
+        third = next_sample(tab)   # the report gets through now: the view stays where the user went
+        assert third == sid and wait_url(tab, sample=sid)
+    finally:
+        context.close()
 
 
 def test_shared_link_opens_the_same_view_in_another_browser(server, open_page, browser):
