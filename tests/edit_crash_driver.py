@@ -1,6 +1,6 @@
 """Test-only: ``python -m tests.edit_crash_driver DATASET [--seed S]`` runs ``affviz serve DATASET --port 0`` — the
 real command, its viser server included — and, from a thread inside it, drives the editor through an endless burst
-of brush strokes with the same :class:`affviz.app.editing.EditController` methods the browser's Edit panel calls
+of brush strokes with the same :class:`affviz.app.edit_controller.EditController` methods the browser's Edit panel calls
 (``open``, ``begin_stroke``, ``dab``, ``end_stroke``, ``save``), without a browser (HTTP-free: a browser would be
 too slow to make a burst).
 
@@ -31,7 +31,7 @@ def sha(values: np.ndarray) -> str:
 
 
 def drive(app, *, seed: int) -> None:
-    from affviz.app.editing import EditController
+    from affviz.app.edit_controller import EditController
     from affviz.app.panes import normalise
 
     ds = app.dataset

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import affviz
-from affviz.app.editing import EditController
+from affviz.app.edit_controller import EditController
 from affviz.app.panes import normalise
 from affviz.core.editing import Camera
 from affviz.store import Journal

@@ -130,7 +130,7 @@ def test_add_affordance_writes_the_native_manifest_and_other_formats_say_why_not
 
 
 def test_tools_of_a_save_are_only_the_steps_that_survive_undo(laso):
-    from affviz.app.editing import EditController
+    from affviz.app.edit_controller import EditController
     from affviz.app.panes import normalise
 
     with affviz.open_dataset(laso) as ds:

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from affviz.core.editing import (
-    Camera, EditSession, PointIndex, apply_to_selection, binarize, box_select, brush, falloff_weights,
+    Camera, UndoStack, PointIndex, apply_to_selection, binarize, box_select, brush, falloff_weights,
     fill_region, grow, pick_ray, project, ray_to_frame, select_region, shrink, smooth, visible_mask,
 )
 from affviz.core.errors import LabelError
@@ -142,7 +142,7 @@ ops = st.lists(st.tuples(st.sampled_from(["set", "add", "subtract", "erase", "sm
 def test_values_stay_in_unit_interval_and_undo_is_exact(ball_index, seq):
     rng = np.random.default_rng(len(seq))
     start = rng.random(ball_index.n).astype(np.float32)
-    session = EditSession(start)
+    session = UndoStack(start)
     finals = []
     for mode, fall, center, radius, strength, value in seq:
         new, touched = brush(session.values, ball_index, center, radius=radius, strength=strength, value=value,
@@ -385,7 +385,7 @@ def test_frames_for_panes():
 
 def test_session_undo_redo_dirty_history(ball_index):
     start = np.random.default_rng(7).random(ball_index.n).astype(np.float32)
-    s = EditSession(start)
+    s = UndoStack(start)
     assert not s.dirty and not s.can_undo and s.history == []
     a, ta = brush(s.values, ball_index, 10, radius=0.3)
     e = s.apply(a, tool="brush", indices=ta)
@@ -416,7 +416,7 @@ def test_session_undo_redo_dirty_history(ball_index):
 
 def test_session_groups_a_stroke(ball_index):
     start = np.zeros(ball_index.n, np.float32)
-    s = EditSession(start)
+    s = UndoStack(start)
     with s.group("brush", note="stroke"):
         for c in (0, 1, 2, 3, 4):
             new, t = brush(s.values, ball_index, c, radius=0.2, strength=0.3)
@@ -439,7 +439,7 @@ def test_session_groups_a_stroke(ball_index):
 def test_session_stores_diffs_not_copies():
     n = 100_000
     idx = PointIndex(sphere(n, 8))
-    s = EditSession(np.zeros(n, np.float32))
+    s = UndoStack(np.zeros(n, np.float32))
     for c in range(20):
         new, t = brush(s.values, idx, c * 997, radius=0.05 * idx.size)
         s.apply(new, tool="brush", indices=t)
@@ -450,7 +450,7 @@ def test_session_stores_diffs_not_copies():
 
 
 def test_session_rejects_bad_values():
-    s = EditSession(np.zeros(10, np.float32))
+    s = UndoStack(np.zeros(10, np.float32))
     bad = np.zeros(10, np.float32)
     bad[3] = np.nan
     with pytest.raises(LabelError, match="point 3"):

@@ -139,7 +139,7 @@ def _save_in_child(root, sid, aff, seed, *, die_before_writing=False) -> int:
 
 
 def test_a_view_opened_before_another_process_saved_shows_its_save_and_cannot_overwrite_it(tmp_path):
-    from affviz.app.editing import EditController
+    from affviz.app.edit_controller import EditController
 
     root = tmp_path / "laso"
     fx_laso.make_laso(root)
@@ -249,7 +249,7 @@ def test_the_viewer_hears_of_a_save_made_by_another_process(tmp_path):
         class editor:
             on_saved_elsewhere = staticmethod(lambda sid, aff, what: heard.append((sid, aff, what)))
 
-    app.sessions[1] = Tab()
+    app.tabs[1] = Tab()
     app.follow_journal(every=0.1)
     sid = app.dataset.ids[0]
     aff = sorted(app.dataset[sid].labels)[0]

@@ -1,4 +1,4 @@
-"""The viser app: one server, a shared dataset and models, and one ``Session`` per browser tab."""
+"""The viser app: one server, a shared dataset and models, and one ``Tab`` per browser tab."""
 from __future__ import annotations
 
 import os
@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from affviz.app import access
-from affviz.app.session import Session
+from affviz.app.tab import Tab
 from affviz.app.text import scrub_paths
 from affviz.app.tables import DatasetTables
 from affviz.core.errors import AffvizError
@@ -180,7 +180,7 @@ class App:
         self._task_index: dict[str, set[str]] | None = None
         self._tasks_by_pair: dict[tuple[str, str], list[Task]] | None = None
         self._adding: set[str] = set()
-        self.sessions: dict[int, "Session"] = {}  # the open tabs (start_server fills it): a save refreshes the others
+        self.tabs: dict[int, "Tab"] = {}  # the open tabs (start_server fills it): a save refreshes the others
         self._page_reports: dict[str, Callable[[str], None]] = {}   # tab secret -> what reads its page's address
 
     def expect_page_report(self, on_report: Callable[[str], None]) -> str:
@@ -273,8 +273,8 @@ class App:
                     on_done(None, AffvizError(self.public(slot.error)))
                     return
                 self._keep(slot)
-                for session in list(self.sessions.values()):
-                    session.model_added(slot.name)
+                for tab in list(self.tabs.values()):
+                    tab.model_added(slot.name)
                 on_done(slot, None)
             finally:
                 self._adding.discard(spec)
@@ -292,16 +292,16 @@ class App:
             while True:
                 time.sleep(every)
                 try:
-                    shown = {s.sample.id for s in list(self.sessions.values())
+                    shown = {s.sample.id for s in list(self.tabs.values())
                              if getattr(s, "sample", None) is not None}
                     rewritten = self.dataset.refresh(sorted(shown)) if shown else []
                     now = self.dataset.journal_version()
                     if now == seen:
                         # Files changed where no journal records it (nothing was ever edited here): redraw.
-                        for session in list(self.sessions.values()):
-                            if getattr(session, "sample", None) is not None and session.sample.id in rewritten:
+                        for tab in list(self.tabs.values()):
+                            if getattr(tab, "sample", None) is not None and tab.sample.id in rewritten:
                                 self.labels_changed()
-                                session.editor.on_saved_elsewhere(session.sample.id, session.aff.value,
+                                tab.editor.on_saved_elsewhere(tab.sample.id, tab.aff.value,
                                                                   "the files were changed on disk by another "
                                                                   "program")
                         continue
@@ -316,8 +316,8 @@ class App:
                                 f"{e.id})" if e.tool == OUTSIDE else
                                 f"{e.author or 'someone'} saved version {n} (journal version {e.id}) from another "
                                 "process")
-                        for session in list(self.sessions.values()):
-                            editor = getattr(session, "editor", None)
+                        for tab in list(self.tabs.values()):
+                            editor = getattr(tab, "editor", None)
                             if editor is not None:
                                 editor.on_saved_elsewhere(sid, aff, what)
                 except Exception as exc:  # noqa: BLE001 — the server keeps serving
@@ -345,8 +345,8 @@ class App:
 
 
 def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
-                 token: str | None = None) -> tuple[viser.ViserServer, dict[int, Session]]:
-    """A running viser server for ``app``: one ``Session`` per connected tab (the dict, by client id, is live).
+                 token: str | None = None) -> tuple[viser.ViserServer, dict[int, Tab]]:
+    """A running viser server for ``app``: one ``Tab`` per connected tab (the dict, by client id, is live).
 
     Every request passes :mod:`affviz.app.access` first (Origin / Host checks; the token). ``token``: the secret
     the page and websocket must carry; None makes one when ``host`` is not loopback (``app.token`` has it).
@@ -364,21 +364,21 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
     if not access.is_loopback(host):
         print(f"affviz: serving on {host}: only visitors with the token in their address can use it",
               file=sys.stderr)
-    sessions: dict[int, Session] = app.sessions
+    tabs: dict[int, Tab] = app.tabs
 
     @server.on_client_connect
     def _(client: viser.ClientHandle) -> None:
-        sessions[client.client_id] = Session(app, client)
+        tabs[client.client_id] = Tab(app, client)
 
     @server.on_client_disconnect
     def _(client: viser.ClientHandle) -> None:
-        s = sessions.pop(client.client_id, None)
+        s = tabs.pop(client.client_id, None)
         if s is not None:
             s.close()
 
     app.follow_journal()
 
-    return server, sessions
+    return server, tabs
 
 
 def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_only: bool = False,

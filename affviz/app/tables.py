@@ -18,7 +18,7 @@ from affviz.evaluation import query_of
 
 if TYPE_CHECKING:
     from affviz.app.server import App
-    from affviz.app.session import Session
+    from affviz.app.tab import Tab
 
 ALL = "(all)"
 METRIC_NAMES = {"auc": "AUC", "aiou": "aIoU", "sim": "SIM", "mae": "MAE"}
@@ -184,16 +184,16 @@ class DatasetTables:
         return index.get(sample_id, len(index))
 
     # --- computing -----------------------------------------------------------------------------------------
-    def start(self, session: "Session") -> None:
-        split = session.metrics.split.value
-        models = session.active_models()
-        threading.Thread(target=self._compute, args=(session, models, split), name="affviz-tables",
+    def start(self, tab: "Tab") -> None:
+        split = tab.metrics.split.value
+        models = tab.active_models()
+        threading.Thread(target=self._compute, args=(tab, models, split), name="affviz-tables",
                          daemon=True).start()
 
-    def _compute(self, session: "Session", models: list[str], split: str) -> None:
+    def _compute(self, tab: "Tab", models: list[str], split: str) -> None:
         ds = self.app.dataset
         tasks = ds.tasks(None if split == ALL else split)
-        panel = session.metrics
+        panel = tab.metrics
         todo = {m: [t for t in tasks if t.id not in self._rows.get(m, {})] for m in models}
         total = sum(len(v) for v in todo.values())
         done, t0, shown_at = 0, time.perf_counter(), 0.0
@@ -238,9 +238,9 @@ class MetricsPanel:
     progress with a count and an ETA, the tables, a histogram per model, and the controls that turn a table row or a
     histogram range into the tab's sample list (viser's markdown cannot be clicked)."""
 
-    def __init__(self, session: "Session", gui):
-        self.s = session
-        splits = tuple(session.ds.splits)
+    def __init__(self, tab: "Tab", gui):
+        self.s = tab
+        splits = tuple(tab.ds.splits)
         default = "test" if "test" in splits else (splits[0] if len(splits) == 1 else ALL)
         self.split = gui.add_dropdown("Evaluate on", (*splits, ALL), initial_value=default,
                                       hint="the split the dataset metrics are computed on")
@@ -254,8 +254,8 @@ class MetricsPanel:
         self._hists: list = []
         self._groups: dict[str, Group] = {}
         self._lock = threading.Lock()
-        g = session.guarded
-        self.button.on_click(g(lambda _: session.app.tables.start(session)))
+        g = tab.guarded
+        self.button.on_click(g(lambda _: tab.app.tables.start(tab)))
         self.pick.on_update(g(lambda _: self._picked()))
 
     # --- progress (called from the computing thread) -------------------------------------------------------

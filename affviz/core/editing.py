@@ -11,10 +11,10 @@ points (N, 3) in the *points' own frame* (the frame the values were stored with;
 - Selections: :func:`grow`, :func:`shrink`, :func:`select_region`, :func:`grow_region` (region growing that stops at
   creases — normals and curvature by PCA of the neighbours, :attr:`PointIndex.normals` — or at a label edge).
 - Whole channel: :func:`smooth`, :func:`binarize`.
-- :class:`EditSession` — undo/redo as per-edit diffs, strokes grouped into one step, ``dirty`` against the saved values.
+- :class:`UndoStack` — undo/redo as per-edit diffs, strokes grouped into one step, ``dirty`` against the saved values.
 
 Tools never modify their input: they return new values (same dtype as the input, clipped to [0, 1]) and, for local
-tools, the indices they touched, which :meth:`EditSession.apply` takes to keep a dab O(points touched).
+tools, the indices they touched, which :meth:`UndoStack.apply` takes to keep a dab O(points touched).
 
 Camera conventions are viser's (checked in viser 1.1.1's ``_viser.py`` ``CameraHandle`` and the client's
 ``CameraControls.tsx`` / ``utils/pointerCoords.ts``): ``position``/``wxyz`` are ``T_world_camera`` ("P_world = [R | t]
@@ -42,7 +42,7 @@ __all__ = [
     "ray_to_frame",
     "brush", "falloff_weights", "apply_to_selection", "grow", "shrink", "select_region", "fill_region",
     "grow_region", "estimate_normals", "REGION_BOUNDS",
-    "smooth", "binarize", "Edit", "EditSession", "FALLOFFS", "BRUSH_MODES", "SELECTION_MODES",
+    "smooth", "binarize", "Step", "UndoStack", "FALLOFFS", "BRUSH_MODES", "SELECTION_MODES",
 ]
 
 FALLOFFS = ("smooth", "linear", "constant")
@@ -835,7 +835,7 @@ def binarize(values: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class Edit:
+class Step:
     """One undoable step. ``indices`` (M,) of the changed points with their ``old`` and ``new`` values (M,), or
     ``indices=None`` with whole-channel ``old``/``new`` (N,) when most points changed."""
 
@@ -863,7 +863,7 @@ class Edit:
         return np.flatnonzero(self.old != self.new)
 
 
-class EditSession:
+class UndoStack:
     """Undo/redo for one channel (``values`` (N,) in [0, 1]; a private copy is kept, in its float dtype).
 
     Each :meth:`apply` stores only what changed (indices + old + new values; a whole-channel pair when that is
@@ -881,8 +881,8 @@ class EditSession:
         self._view = v.view()
         self._view.setflags(write=False)
         self._saved = v.copy()
-        self._undo: list[Edit] = []
-        self._redo: list[Edit] = []
+        self._undo: list[Step] = []
+        self._redo: list[Step] = []
         self._group: tuple[str, str, np.ndarray, list[np.ndarray], list[np.ndarray]] | None = None
         self.lock = threading.RLock()
 
@@ -939,7 +939,7 @@ class EditSession:
 
     # -- editing
     def apply(self, new_values: np.ndarray, *, tool: str, note: str = "", indices: np.ndarray | None = None
-              ) -> Edit | None:
+              ) -> Step | None:
         """Make ``new_values`` (N,) current as one undo step named ``tool`` (clears the redo history). With
         ``indices`` (the ``touched`` a tool returned), only those positions are read from ``new_values`` — O(M) —
         and the rest is kept as it is; without, the whole array is compared. Values must be finite and in [0, 1].
@@ -985,7 +985,7 @@ class EditSession:
                 self.end_group()
             self._group = (tool, note, np.zeros(self.n, dtype=bool), [], [])
 
-    def end_group(self) -> Edit | None:
+    def end_group(self) -> Step | None:
         """Close the open group; returns its step (None when it changed nothing, or no group was open)."""
         with self.lock:
             if self._group is None:
@@ -1022,7 +1022,7 @@ class EditSession:
 
         return _Group()
 
-    def undo(self) -> Edit | None:
+    def undo(self) -> Step | None:
         """Revert the last step (closing an open group first); returns it, or None when there is nothing to undo."""
         with self.lock:
             if self._group is not None:
@@ -1034,7 +1034,7 @@ class EditSession:
             self._redo.append(e)
             return e
 
-    def redo(self) -> Edit | None:
+    def redo(self) -> Step | None:
         """Re-apply the last undone step; returns it, or None when there is nothing to redo."""
         with self.lock:
             if self._group is not None:
@@ -1046,21 +1046,21 @@ class EditSession:
             self._undo.append(e)
             return e
 
-    def _put(self, e: Edit, vals: np.ndarray) -> None:
+    def _put(self, e: Step, vals: np.ndarray) -> None:
         if e.indices is None:
             self._values[:] = vals
         else:
             self._values[e.indices] = vals
 
-    def _record(self, tool: str, note: str, idx: np.ndarray, old: np.ndarray, new: np.ndarray) -> Edit:
+    def _record(self, tool: str, note: str, idx: np.ndarray, old: np.ndarray, new: np.ndarray) -> Step:
         n, item = self.n, self._values.dtype.itemsize
         idx_dtype = np.int32 if n < 2**31 else np.int64
         if idx.size * (np.dtype(idx_dtype).itemsize + 2 * item) > 2 * n * item:
             full_old = self._values.copy()
             full_old[idx] = old
-            e = Edit(tool, note, None, full_old, self._values.copy())
+            e = Step(tool, note, None, full_old, self._values.copy())
         else:
-            e = Edit(tool, note, idx.astype(idx_dtype), old.copy(), new.copy())
+            e = Step(tool, note, idx.astype(idx_dtype), old.copy(), new.copy())
         for a in (e.old, e.new) + ((e.indices,) if e.indices is not None else ()):
             a.setflags(write=False)
         return e

@@ -1,14 +1,8 @@
 """Editing mode: hand-correct the ground truth of the current (sample, affordance) in the browser.
 
-Two layers:
-
-- :class:`EditController` — no viser: the channel being edited (an :class:`~affviz.core.editing.EditSession` with
-  unlimited undo/redo), the tools, and the bookkeeping that makes it durable. Every operation that changes the values
-  is journaled at once as a *draft* (``Dataset.put_draft``: SQLite WAL, ``synchronous=FULL``; a brush stroke at its
-  end) before the method returns, so a crash loses no acknowledged operation; **Save** writes the values back through
-  ``Dataset.save_labels(..., expected_version=<version when editing began>)`` and drops the draft.
-- :class:`EditPanel` — the "Edit labels" folder of one browser tab (a :class:`~affviz.app.session.Session`): the
-  widgets, the pointer gestures, the modals, and the drawing of the edited ground-truth pane.
+:class:`EditPanel` is the "Edit labels" folder of one browser tab (a :class:`~affviz.app.tab.Tab`): the widgets,
+the pointer gestures, the modals, and the drawing of the edited ground-truth pane. What it does to the labels goes
+through an :class:`~affviz.app.edit_controller.EditController`.
 
 Gestures while editing (all on the ground-truth pane, the left one):
 
@@ -30,7 +24,6 @@ import os
 import queue
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -39,21 +32,18 @@ import numpy as np
 
 from affviz.app.text import clean_name, md_code, md_escape
 from affviz.core.editing import (
-    BRUSH_MODES, FALLOFFS, REGION_BOUNDS, Camera, EditSession, PointIndex, apply_to_selection, binarize, box_select,
-    brush, depth_visible, fill_region, grow, grow_region, pick_ray, polygon_select, project, ray_to_frame, shrink,
-    smooth,
+    BRUSH_MODES, FALLOFFS, REGION_BOUNDS, Camera, apply_to_selection, box_select,
+    depth_visible, grow_region, pick_ray, polygon_select, project, ray_to_frame, smooth,
 )
 from affviz.app.brush_cursor import cursor_html
+from affviz.app.edit_controller import EditController, history_label, plural
 from affviz.core.errors import AffvizError, ConflictError, ReadOnlyError
-from affviz.store import Draft, Edit
 
 if TYPE_CHECKING:
     from affviz.app.panes import View
-    from affviz.app.session import Session
-    from affviz.core.sample import Sample
-    from affviz.formats import Dataset
+    from affviz.app.tab import Tab
 
-__all__ = ["EditController", "EditPanel", "default_author"]
+__all__ = ["EditPanel", "default_author"]
 
 SELECTION_TINT = np.array([0, 190, 255], dtype=np.float64)   # selected points are drawn blended with this cyan
 CURSOR_COLOR = (0, 190, 255)
@@ -74,396 +64,6 @@ def _is_loopback(address: str) -> bool:
     from affviz.app.access import is_loopback
 
     return is_loopback(address)
-
-
-def _history_label(e: Edit) -> str:
-    """One History entry: the channel's version and the journal id first, then when, who, how (and the note)."""
-    note = f" · {' '.join(e.note.split())[:48]}" if e.note else ""
-    return (f"v{e.version} · #{e.id} · {datetime.fromtimestamp(e.time):%Y-%m-%d %H:%M:%S} · {e.author or '?'} · "
-            f"{e.tool or '?'}{note}")
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}{'' if n == 1 else 's'}"
-
-
-# ------------------------------------------------------------------------------------------------------------
-# The controller: editing one channel, durably
-
-
-class EditController:
-    """The state and operations of editing one label channel, with every change journaled as a draft.
-
-    ``dataset``: the shared :class:`~affviz.formats.Dataset`; ``key``: this editor's session key in the drafts table
-    (one per browser tab); ``author``: written with drafts and saves. Thread-safe (one re-entrant lock); every method
-    that changes the values returns once the draft is on disk — except inside a stroke, which is journaled by
-    :meth:`end_stroke`.
-    """
-
-    def __init__(self, dataset: "Dataset", *, key: str | None = None, author: str = ""):
-        self.ds = dataset
-        self.key = key or uuid.uuid4().hex
-        self.author = author
-        self.lock = threading.RLock()
-        self.sample_id: str | None = None
-        self.affordance: str | None = None
-        self.session: EditSession | None = None
-        self.index: PointIndex | None = None
-        self.base_version = 0              # journal id of the channel's newest edit when editing began (conflicts)
-        self.base_number = 0               # ... and the channel's own version number (1, 2, 3 ...) it is
-        self.selection: np.ndarray | None = None
-        self._stroke: str | None = None
-        self._saved_depth = 0              # undo depth at the last save ...
-        self._off_path = 0                 # ... plus steps that branched away from it (for the "unsaved" count)
-        self.last_draft: Draft | None = None
-        self.journal_ms: list[float] = []  # how long each draft write took (bench)
-
-    # --- state ---------------------------------------------------------------------------------------------
-    @property
-    def active(self) -> bool:
-        return self.session is not None
-
-    def editing(self, sample_id: str | None, affordance: str | None) -> bool:
-        return self.session is not None and (sample_id, affordance) == (self.sample_id, self.affordance)
-
-    @property
-    def values(self) -> np.ndarray:
-        """(N,) the current (unsaved) values: a read-only live view."""
-        return self.session.values
-
-    @property
-    def dirty(self) -> bool:
-        return self.session is not None and self.session.dirty
-
-    @property
-    def unsaved(self) -> int:
-        """How many operations are not saved (0 when the values equal the saved ones)."""
-        with self.lock:
-            if self.session is None or not self.session.dirty:
-                return 0
-            return max(1, abs(len(self.session.history) - self._saved_depth) + self._off_path)
-
-    @property
-    def can_undo(self) -> bool:
-        return self.session is not None and self.session.can_undo
-
-    @property
-    def can_redo(self) -> bool:
-        return self.session is not None and self.session.can_redo
-
-    def open(self, sample: "Sample", affordance: str, points: np.ndarray) -> None:
-        """Start editing ``affordance`` of ``sample``; ``points`` (N, 3) in the frame picking rays will be given in
-        (the displayed points). Raises ReadOnlyError when the dataset cannot store this channel."""
-        aff = self.ds.resolve_affordance(affordance)
-        self.ds.check_writable(sample.id, aff)
-        version, values = self._saved(sample.id, aff)
-        index = PointIndex(points)
-        with self.lock:
-            self.sample_id, self.affordance = sample.id, aff
-            self.session = EditSession(values)
-            self.index = index
-            self.base_version = version
-            self.base_number = self._number(version)
-            self.selection = None
-            self._stroke = None
-            self._saved_depth, self._off_path = 0, 0
-
-    def _saved(self, sample_id: str, aff: str) -> tuple[int, np.ndarray]:
-        """(version, values) of a channel as saved — by any tab or process, or by a program that rewrote the files
-        (``Dataset.refresh`` journals that), not as some tab last drew it. The version is read after the files are
-        checked and before the values: a save landing in between makes ours conflict; it is never overwritten."""
-        self.ds.refresh([sample_id])
-        version = self.ds.label_version(sample_id, aff)
-        sample = self.ds.sample(sample_id)
-        labels = sample.labels.get(aff)
-        values = np.zeros(sample.num_points, np.float32) if labels is None else np.asarray(labels, np.float32)
-        return version, values
-
-    def _number(self, edit_id: int) -> int:
-        """The channel's own version number that journal id ``edit_id`` made (0: the original)."""
-        return next((e.version for e in self.ds.channel_history(self.sample_id, self.affordance)
-                     if e.id == edit_id), 0) if edit_id else 0
-
-    @property
-    def tools(self) -> list[str]:
-        """The tools of the unsaved steps that are still in effect (an undone step is not listed; "undo" when the
-        values went back behind the last save)."""
-        with self.lock:
-            if self.session is None:
-                return []
-            kept = list(dict.fromkeys(self.session.history[self._saved_depth:]))
-            if self._off_path or len(self.session.history) < self._saved_depth:
-                kept.append("undo")
-            return kept
-
-    def close(self) -> None:
-        """Stop editing (unsaved values stay in the drafts table: they are offered back the next time)."""
-        with self.lock:
-            if self._stroke is not None:
-                self.end_stroke()
-            self.session = self.index = self.selection = None
-            self.sample_id = self.affordance = None
-
-    # --- journaling ----------------------------------------------------------------------------------------
-    def _changed(self, edit: Edit | None, tool: str, *, depth_before: int) -> bool:
-        """Bookkeeping after one undoable step; journals the draft. True when the values changed."""
-        if edit is None:
-            return False
-        if depth_before < self._saved_depth:       # a new branch behind the save point: the saved state is off it
-            self._off_path += self._saved_depth - depth_before
-            self._saved_depth = depth_before
-        self._journal(tool)
-        return True
-
-    def _journal(self, tool: str) -> None:
-        """Make the drafts table hold exactly the unsaved state: the values when dirty, nothing when not."""
-        t = time.perf_counter()
-        if self.session.dirty:
-            self.last_draft = self.ds.put_draft(self.key, self.sample_id, self.affordance, self.session.values,
-                                                base_version=self.base_version, operations=self.unsaved,
-                                                author=self.author or None, tool=tool)
-        else:
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
-            self.last_draft = None
-        self.journal_ms.append((time.perf_counter() - t) * 1e3)
-
-    def _require(self) -> EditSession:
-        if self.session is None:
-            raise AffvizError("not editing: tick 'Edit labels' first")
-        return self.session
-
-    def _step(self, new_values: np.ndarray, tool: str, indices: np.ndarray | None = None, note: str = "") -> bool:
-        with self.lock:
-            s = self._require()
-            depth = len(s.history)
-            return self._changed(s.apply(new_values, tool=tool, indices=indices, note=note), tool, depth_before=depth)
-
-    # --- picking -------------------------------------------------------------------------------------------
-    def pick(self, origin, direction, *, tolerance: float | None = None) -> int | None:
-        """The point a ray (in the edited points' frame) hits, or None."""
-        return pick_ray(self.index, origin, direction, tolerance=tolerance)
-
-    def visible(self, camera: Camera | None) -> np.ndarray | None:
-        return self.index.visible(camera) if camera is not None else None
-
-    # --- brush ---------------------------------------------------------------------------------------------
-    def begin_stroke(self, tool: str = "brush") -> None:
-        with self.lock:
-            s = self._require()
-            if self._stroke is not None:
-                self.end_stroke()
-            self._stroke_depth = len(s.history)
-            s.begin_group(tool)
-            self._stroke = tool
-
-    def dab(self, center, *, radius: float, strength: float = 1.0, value: float = 1.0, falloff: str = "smooth",
-            mode: str = "set", mask: np.ndarray | None = None) -> np.ndarray:
-        """One dab at ``center`` (a point index or a (3,) position); ``radius`` is a fraction of the object's size
-        (bounding-box diagonal). Inside a stroke it joins the stroke; alone it is one journaled step. Returns the
-        touched indices."""
-        with self.lock:
-            s = self._require()
-            new, idx = brush(s.values, self.index, center, radius=radius * self.index.size, strength=strength,
-                             value=value, falloff=falloff, mode=mode, mask=mask)
-            if self._stroke is not None:
-                s.apply(new, tool=self._stroke, indices=idx)
-            else:
-                self._step(new, f"brush-{mode}", idx)
-            return idx
-
-    def end_stroke(self) -> bool:
-        """Close the stroke: one undo step, journaled. True when it changed anything."""
-        with self.lock:
-            if self._stroke is None or self.session is None:
-                return False
-            tool, self._stroke = self._stroke, None
-            return self._changed(self.session.end_group(), tool, depth_before=self._stroke_depth)
-
-    @property
-    def in_stroke(self) -> bool:
-        return self._stroke is not None
-
-    # --- selection -----------------------------------------------------------------------------------------
-    def select_box(self, screen_min, screen_max, *, camera: Camera, visible_only: bool = True) -> int:
-        """Replace the selection by the points in a screen rectangle (``camera`` in the points' frame)."""
-        with self.lock:
-            self._require()
-            sel = box_select(self.index, screen_min, screen_max, camera=camera, visible_only=visible_only)
-            self.selection = sel if sel.any() else None
-            return int(sel.sum())
-
-    def deselect(self) -> None:
-        with self.lock:
-            self.selection = None
-
-    def grow_selection(self, steps: int = 1) -> int:
-        with self.lock:
-            if self.selection is not None:
-                self.selection = grow(self.selection, self.index, steps=steps)
-            return self.selected
-
-    def shrink_selection(self, steps: int = 1) -> int:
-        with self.lock:
-            if self.selection is not None:
-                sel = shrink(self.selection, self.index, steps=steps)
-                self.selection = sel if sel.any() else None
-            return self.selected
-
-    @property
-    def selected(self) -> int:
-        return int(self.selection.sum()) if self.selection is not None else 0
-
-    def apply_selection(self, mode: str, value: float = 1.0) -> bool:
-        """Set / add / subtract ``value`` on the selected points, or clear them (mode "clear")."""
-        with self.lock:
-            s = self._require()
-            if self.selection is None:
-                raise AffvizError("nothing is selected: shift-drag a box over the ground-truth pane first")
-            new, idx = apply_to_selection(s.values, self.selection, mode=mode, value=value)
-            return self._step(new, f"selection-{mode}", idx)
-
-    # --- whole channel -------------------------------------------------------------------------------------
-    def smooth(self, *, iterations: int = 1, alpha: float = 0.5) -> bool:
-        """Laplacian smoothing of the channel (of the selection only, when there is one)."""
-        with self.lock:
-            s = self._require()
-            return self._step(smooth(s.values, self.index, iterations=iterations, alpha=alpha, mask=self.selection),
-                              "smooth")
-
-    def binarize(self, threshold: float) -> bool:
-        with self.lock:
-            s = self._require()
-            return self._step(binarize(s.values, threshold=threshold), "binarize", note=f"at {threshold:g}")
-
-    def fill(self, seed: int, *, threshold: float, value: float) -> bool:
-        """Bucket fill: the connected region of ``seed`` on its side of ``threshold`` becomes ``value``."""
-        with self.lock:
-            s = self._require()
-            new, idx = fill_region(s.values, self.index, seed, threshold=threshold, value=value)
-            return self._step(new, "fill", idx)
-
-    def set_values(self, values: np.ndarray, tool: str, note: str = "") -> bool:
-        """Replace the whole channel (copy from another affordance, a model's prediction, reset) as one step."""
-        with self.lock:
-            s = self._require()
-            v = np.clip(np.asarray(values, dtype=np.float64).reshape(-1), 0.0, 1.0)
-            if v.shape != (s.n,):
-                raise AffvizError(f"{tool}: got {v.shape[0]} values for an object with {s.n} points")
-            return self._step(v.astype(s.values.dtype), tool, note=note)
-
-    def reset_to_saved(self) -> bool:
-        with self.lock:
-            s = self._require()
-            return self._step(s.saved, "reset")
-
-    # --- undo / redo ---------------------------------------------------------------------------------------
-    def undo(self) -> bool:
-        with self.lock:
-            s = self._require()
-            if self._stroke is not None:
-                self.end_stroke()
-            e = s.undo()
-            if e is not None:
-                self._journal("undo")
-            return e is not None
-
-    def redo(self) -> bool:
-        with self.lock:
-            s = self._require()
-            e = s.redo()
-            if e is not None:
-                self._journal("redo")
-            return e is not None
-
-    # --- saving --------------------------------------------------------------------------------------------
-    def save(self, *, note: str | None = None, overwrite: bool = False) -> Edit | None:
-        """Write the values into the dataset (journal first, then the format's own file). Raises ConflictError when
-        someone saved the channel since editing began (unless ``overwrite``); None when there was nothing to save."""
-        with self.lock:
-            s = self._require()
-            if self._stroke is not None:
-                self.end_stroke()
-            if not s.dirty and not overwrite:
-                return None
-            values = s.values.copy()
-            edit = self.ds.save_labels(self.sample_id, self.affordance, values, author=self.author or None,
-                                       note=note or None, tool=", ".join(self.tools) or "edit",
-                                       expected_version=None if overwrite else self.base_version)
-            s.mark_saved()
-            self.base_version, self.base_number = edit.id, edit.version or self._number(edit.id)
-            self._saved_depth, self._off_path = len(s.history), 0
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
-            self.last_draft = None
-            return edit
-
-    def reload(self, sample: "Sample") -> None:
-        """Take the saved values (someone else's save) as the new start: the unsaved edits and their history go."""
-        with self.lock:
-            if self.session is None:
-                return
-            self.base_version, values = self._saved(self.sample_id, self.affordance)
-            self.base_number = self._number(self.base_version)
-            self.session = EditSession(values)
-            self._stroke = None
-            self._saved_depth, self._off_path = 0, 0
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
-            self.last_draft = None
-
-    def discard(self) -> None:
-        """Drop the unsaved edits: back to the saved values (one undoable step), and no draft."""
-        with self.lock:
-            if self.session is None:
-                return
-            if self._stroke is not None:
-                self.end_stroke()
-            self.reset_to_saved()
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
-            self.last_draft = None
-
-    # --- recovery ------------------------------------------------------------------------------------------
-    def recoverable(self, sample: "Sample", affordance: str, *, exclude: set[str] = frozenset()
-                    ) -> tuple[Draft, np.ndarray] | None:
-        """The newest draft of this channel that is not being edited — left by a session not in ``exclude`` (the
-        other live tabs), or by this one before it stopped editing — and that differs from the saved values; drafts
-        that equal them (a crash between save and discard) are deleted."""
-        try:
-            aff = self.ds.resolve_affordance(affordance)
-        except AffvizError:
-            return None
-        saved = sample.labels.get(aff)
-        for d in self.ds.drafts(sample.id, aff):
-            if d.session in exclude or (d.session == self.key and self.editing(sample.id, aff)):
-                continue
-            values = self.ds.draft_values(d)
-            if values is None:
-                continue
-            if values.shape[0] != sample.num_points or (saved is not None and np.array_equal(values, saved)):
-                try:
-                    self.ds.discard_draft(d.session, d.sample_id, d.affordance)
-                except AffvizError:
-                    pass
-                continue
-            return d, values
-        return None
-
-    def recover(self, draft: Draft, values: np.ndarray) -> None:
-        """Adopt another session's draft: its values become one undoable step here, with its version as the base
-        (so a save conflicts if someone saved since); it is re-journaled under this key before the old one goes."""
-        with self.lock:
-            s = self._require()
-            if (draft.sample_id, draft.affordance) != (self.sample_id, self.affordance):
-                raise AffvizError("that draft belongs to another sample or affordance")
-            depth = len(s.history)
-            edit = s.apply(np.asarray(values, s.values.dtype), tool="recover")
-            self.base_version = draft.base_version
-            self.base_number = self._number(draft.base_version)
-            if edit is not None:
-                self._off_path += max(0, draft.operations - 1)
-                self._changed(edit, "recover", depth_before=depth)
-            if draft.session != self.key:  # (this key's row now holds the recovered values)
-                self.ds.discard_draft(draft.session, draft.sample_id, draft.affordance)
-            elif edit is None:
-                self._journal("recover")
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -502,13 +102,13 @@ class _Serial:
 
 
 class EditPanel:
-    """The "Edit labels" folder of one tab and everything it does to the scene. Created by the Session."""
+    """The "Edit labels" folder of one tab and everything it does to the scene. Created by the Tab."""
 
-    def __init__(self, session: "Session"):
-        self.s = session
-        self.app = session.app
-        self.ds = session.ds
-        self.client = session.client
+    def __init__(self, tab: "Tab"):
+        self.s = tab
+        self.app = tab.app
+        self.ds = tab.ds
+        self.client = tab.client
         self.peer = self.app.peer_of(self.client.client_id) if hasattr(self.app, "peer_of") else "unknown address"
         # The server's login name is a fair default only for tabs on this machine.
         self._typed_author = default_author() if _is_loopback(self.peer) else ""
@@ -723,7 +323,7 @@ class EditPanel:
 
         self._open_modal(
             "Unsaved edits",
-            f"**{_plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
+            f"**{plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
             "before you stop editing?",
             [("Save", lambda: self.save(then=self.disable)), ("Discard", discard), ("Keep editing", None)])
 
@@ -1204,7 +804,7 @@ class EditPanel:
             return
         self._open_modal(
             "Reset to saved?",
-            f"This drops **{_plural(ctl.unsaved, 'unsaved change')}** to the **{md_escape(ctl.affordance)}** labels "
+            f"This drops **{plural(ctl.unsaved, 'unsaved change')}** to the **{md_escape(ctl.affordance)}** labels "
             f"of {md_code(ctl.sample_id)} (Undo brings them back while this tab stays open).",
             [("Reset", lambda: ctl.reset_to_saved()), ("Cancel", None)])
 
@@ -1247,7 +847,7 @@ class EditPanel:
         self._refresh_lists()
         self._pending_full = True
         who = self.ctl.author or "another tab"
-        for other in list(getattr(self.app, "sessions", {}).values()):
+        for other in list(getattr(self.app, "tabs", {}).values()):
             if getattr(other, "editor", None) is None:
                 continue
             try:
@@ -1331,7 +931,7 @@ class EditPanel:
                     self.serial.submit(job)
                 b.on_click(click)
 
-    # --- the Session's hooks -------------------------------------------------------------------------------
+    # --- the Tab's hooks -------------------------------------------------------------------------------
     def edited_gt(self) -> np.ndarray | None:
         """The values the ground-truth pane and the metrics use while this channel is edited, else None."""
         s = self.s
@@ -1348,7 +948,7 @@ class EditPanel:
             return view
         self.predictions_changed()
         n = self.ctl.unsaved
-        title = view.title + (f" · {_plural(n, 'unsaved change')}" if n else " · editing")
+        title = view.title + (f" · {plural(n, 'unsaved change')}" if n else " · editing")
         sel = self.ctl.selection
         if sel is None:
             return replace(view, title=title, caption="")
@@ -1358,7 +958,7 @@ class EditPanel:
                        colors=colors.astype(np.uint8))
 
     def intercept_leave(self) -> bool:
-        """Called first by ``Session.show_sample``: True (and a Save / Discard / Stay modal) when that would leave a
+        """Called first by ``Tab.show_sample``: True (and a Save / Discard / Stay modal) when that would leave a
         channel with unsaved edits."""
         s, ctl = self.s, self.ctl
         if not self.enabled or not ctl.dirty or not s.ids:
@@ -1389,13 +989,13 @@ class EditPanel:
 
         self.serial.submit(lambda: self._open_modal(
             "Unsaved edits",
-            f"**{_plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
+            f"**{plural(n, 'unsaved change')}** to the **{md_escape(aff)}** labels of {md_code(sid)}. Save them "
             "before leaving?",
             [("Save", lambda: self.save(then=go)), ("Discard", discard), ("Stay", stay)]))
         return True
 
     def sample_shown(self) -> None:
-        """Called last by ``Session.show_sample``: follow the new (sample, affordance) and offer its drafts back."""
+        """Called last by ``Tab.show_sample``: follow the new (sample, affordance) and offer its drafts back."""
         self.serial.submit(self._after_show)
 
     def _after_show(self) -> None:
@@ -1411,13 +1011,13 @@ class EditPanel:
             self._refresh_lists()
             self._pending_full = True   # the pane shows the channel being edited now
         else:
-            self._update_status()       # (browsing only: no redraw, the Session has just drawn)
+            self._update_status()       # (browsing only: no redraw, the Tab has just drawn)
         if not self.app.read_only:
             self._offer_drafts()
 
     def _live_keys(self) -> set[str]:
         """The draft keys of the other tabs open on this server (their drafts are theirs, not offered here)."""
-        return {o.editor.ctl.key for o in list(getattr(self.app, "sessions", {}).values())
+        return {o.editor.ctl.key for o in list(getattr(self.app, "tabs", {}).values())
                 if getattr(o, "editor", None) is not None and o.editor is not self}
 
     def _offer_drafts(self) -> None:
@@ -1446,9 +1046,9 @@ class EditPanel:
             self._refresh_lists()
 
         self._open_modal(
-            f"Recover {_plural(n, 'unsaved edit')}?",
+            f"Recover {plural(n, 'unsaved edit')}?",
             f"The **{md_escape(draft.affordance)}** labels of {md_code(draft.sample_id)} have "
-            f"{_plural(n, 'unsaved edit')}{f' by **{md_escape(draft.author)}**' if draft.author else ''} from {when} "
+            f"{plural(n, 'unsaved edit')}{f' by **{md_escape(draft.author)}**' if draft.author else ''} from {when} "
             f"(last tool: {md_escape(draft.tool or '?')}) that "
             "were never saved — the server stopped, or their tab was closed.",
             [("Recover", recover), ("Discard them", discard), ("Not now", None)])
@@ -1488,7 +1088,7 @@ class EditPanel:
         version = (f"version {ctl.base_number} (edit #{ctl.base_version})" if ctl.base_version else
                    "version 0 (the original)")
         parts = [f"Editing **{md_escape(ctl.affordance)}** of {md_code(ctl.sample_id)} · "
-                 + (f"**{_plural(n, 'unsaved change')}**" if n else "all saved")
+                 + (f"**{plural(n, 'unsaved change')}**" if n else "all saved")
                  + f" · {version} · as **{md_escape(ctl.author or '?')}**"]
         if self._fill_armed:
             parts.append("Click a point of the left pane to fill its region.")
@@ -1522,7 +1122,7 @@ class EditPanel:
             edits = list(reversed(self.ds.channel_history(s.sample.id, s.aff.value)))
         except AffvizError:   # an affordance this dataset cannot store: no history
             edits = []
-        self._history = {_history_label(e): e for e in edits}
+        self._history = {history_label(e): e for e in edits}
         self._history_of = (s.sample.id, s.aff.value, edits[0].id if edits else 0)
         opts = (*self._history, ORIGINAL)
         if tuple(self.history.options) != opts:
@@ -1612,7 +1212,7 @@ class EditPanel:
         known = name in self.app.affordances
         if not known:
             self.app.affordances.append(name)
-        for other in list(getattr(self.app, "sessions", {}).values()):
+        for other in list(getattr(self.app, "tabs", {}).values()):
             try:
                 other.refresh_affordances()
             except Exception as exc:  # noqa: BLE001 — one broken tab must not stop the others
@@ -1623,7 +1223,7 @@ class EditPanel:
                       "it to label this sample for it.")
 
     def predictions_changed(self) -> None:
-        """A model answered: the "Prediction" dropdown follows the session's answers."""
+        """A model answered: the "Prediction" dropdown follows the tab's answers."""
         preds = tuple(self.s.answers) or ("(no answer yet)",)
         if tuple(self.pred_from.options) != preds:
             self.pred_from.options = preds

@@ -96,7 +96,7 @@ def ply_bytes(points: np.ndarray, colors: np.ndarray, values: np.ndarray | None)
     return header.encode() + rec.tobytes()
 
 
-class Session:
+class Tab:
     def __init__(self, app: "App", client: viser.ClientHandle):
         self.app = app
         self.ds = app.dataset
@@ -114,12 +114,12 @@ class Session:
         self.reasons: dict[str, str] = {}   # model name → why its pane has no answer (shown as the caption)
         self.image: np.ndarray | None = None
         self.image_info: InteractionImage | None = None
-        self.worker = LatestWorker(f"affviz-session-{client.client_id}", self._job_failed)
+        self.worker = LatestWorker(f"affviz-tab-{client.client_id}", self._job_failed)
         self._draw_lock = threading.RLock()
         self._building = True
         self._build_gui()
         limit_uploads(client, MAX_UPLOAD, self._upload_refused)
-        from affviz.app.editing import EditPanel  # editing mode (hooks: gt, views, show_sample, close)
+        from affviz.app.edit_panel import EditPanel  # editing mode (hooks: gt, views, show_sample, close)
 
         self.editor = EditPanel(self)
         self._building = False
