@@ -2,8 +2,8 @@
 
 Opening a dataset imports neither torch nor viser.
 """
-from affviz.core.errors import (AffvizError, ConflictError, FormatError, LabelError, ReadOnlyError, UnknownAffordanceError,
-                                UnknownFormatError, UnknownSampleError, WriteError)
+from affviz.core.errors import (AffvizError, ConflictError, FormatError, LabelError, ReadOnlyError,
+                                UnknownAffordanceError, UnknownFormatError, UnknownSampleError, WriteError)
 from affviz.core.sample import InteractionImage, Mesh, Sample, Task
 from affviz.formats import Dataset, open_dataset
 
@@ -11,6 +11,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "open_dataset", "Dataset", "Sample", "Task", "InteractionImage", "Mesh",
-    "AffvizError", "ConflictError", "FormatError", "LabelError", "ReadOnlyError", "UnknownAffordanceError", "UnknownFormatError",
-    "UnknownSampleError", "WriteError",
+    "AffvizError", "ConflictError", "FormatError", "LabelError", "ReadOnlyError", "UnknownAffordanceError",
+    "UnknownFormatError", "UnknownSampleError", "WriteError",
 ]

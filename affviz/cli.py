@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -65,16 +64,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return run(["--list"] if args.list else args.names, as_json=args.json, quick=args.quick)
 
 
-def _open_models(specs: list[str]) -> list:
-    """The models of repeated ``--model`` options, with labels made unique for the table."""
-    from affviz.models.registry import open_model
+def _open_models(specs: list[str], text_encoder: Path | None = None) -> list:
+    """The models of repeated ``--model`` options, with labels made unique for the table; ``text_encoder`` goes to
+    the ports that take one."""
+    from affviz.models.registry import open_model, unique_label
 
-    models, seen = [], {}
+    models: list = []
     for spec in specs:
-        m = open_model(spec)
-        seen[m.name] = seen.get(m.name, 0) + 1
-        if seen[m.name] > 1:
-            m.name = f"{m.name}#{seen[m.name]}"
+        m = open_model(spec, text_encoder=text_encoder)
+        m.name = unique_label(m.name, {o.name for o in models})
         models.append(m)
     return models
 
@@ -91,7 +89,7 @@ def _write_json(target: str, payload) -> None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from affviz.evaluation import (evaluate, format_tables, noise_sweep, protocol_seeds, table_records,
+    from affviz.evaluation import (NOISE_RHOS, evaluate, format_tables, noise_sweep, protocol_seeds, table_records,
                                    write_csv)
     from affviz.formats import open_dataset
 
@@ -101,12 +99,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if b not in ("class", "affordance"):
             raise AffvizError(f"--by {b!r}: give class, affordance or class,affordance")
     seeds = protocol_seeds(ds.format, votes=args.votes)
-    models = _open_models(args.model)
+    models = _open_models(args.model, args.text_encoder)
     quiet_stdout = args.json == "-"
     if args.noise_sweep is not None:
         rhos = tuple(float(x) for x in args.noise_sweep.split(",")) if args.noise_sweep else None
         sweep = noise_sweep(ds, models, split=args.split, seeds=seeds, offset=args.noise_offset,
-                            **({"rhos": rhos} if rhos else {}))
+                            rhos=rhos or NOISE_RHOS)
         plot = sweep.plot(args.plot)
         if not quiet_stdout:
             print(sweep.format())
@@ -133,7 +131,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from affviz.formats import open_dataset
 
     ds = open_dataset(args.path, format=args.format)
-    [model] = _open_models([args.model])
+    [model] = _open_models([args.model], args.text_encoder)
     seeds = protocol_seeds(ds.format, votes=args.votes)
     m = save_predictions(ds, model, args.out, spec=args.model, split=args.split, seeds=seeds,
                          overwrite=args.overwrite)
@@ -162,7 +160,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model,
                  token=args.token, allow_add_model=args.allow_add_model or (),
-                 allow_model_code=args.allow_model_code)
+                 allow_model_code=args.allow_model_code, text_encoder=args.text_encoder)
 
 
 FORMAT_HELP = "laso, piad, piadv2, affordancenet or affviz (default: sniffed from the layout)"
@@ -233,7 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default rho 0,0.15,…,0.85; or give a comma list)")
     e.add_argument("--noise-offset", type=float, default=0.1, metavar="DELTA",
                    help="how far each perturbed point moves, as a fraction of the object's radius (default 0.1)")
-    e.add_argument("--plot", type=Path, default=Path("noise_sweep.png"), help="PNG of the noise sweep (default: noise_sweep.png)")
+    e.add_argument("--plot", type=Path, default=Path("noise_sweep.png"),
+                   help="PNG of the noise sweep (default: noise_sweep.png)")
     e.add_argument("--format", default=None, help=FORMAT_HELP)
     _add_text_encoder(e)
     e.set_defaults(func=_cmd_eval)
@@ -289,8 +288,6 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["train"]:  # its options live with the training code
         argv = ["train", "--", *argv[1:]]
     args = build_parser().parse_args(argv)
-    if getattr(args, "text_encoder", None) is not None:
-        os.environ["AFFVIZ_ROBERTA"] = str(args.text_encoder)
     try:
         return args.func(args)
     except AffvizError as exc:

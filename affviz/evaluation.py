@@ -1,4 +1,4 @@
-"""Run grounding models over a dataset's tasks and build the field's tables (FORMATS.md §6).
+"""Run grounding models over a dataset's tasks and build the field's tables (docs/formats.md §6).
 
 The official protocols: LASO averages the predictions of 3 passes seeded 0, 1, 2 (its farthest point sampling starts
 at a random point); PIAD and PIADv2 make one pass seeded 42. ``--votes N`` averages passes seeded 0 … N-1 instead.
@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from affviz.core.arrays import unit_range_problem
 from affviz.core.errors import AffvizError
-from affviz.core.metrics import aggregate, sample_metrics
+from affviz.core.metrics import PRINTED, aggregate, format_metric, sample_metrics
 from affviz.core.sample import InteractionImage, Task
 from affviz.formats.dataset import Dataset
+from affviz.models.base import build_query, check_scores
 
 GROUPS = {"class": "object_class", "affordance": "affordance"}
 PROTOCOLS = {"laso": (0, 1, 2), "piad": (42,), "piadv2": (42,)}
@@ -63,22 +63,10 @@ def load_image(image: InteractionImage) -> np.ndarray:
 
 
 def query_of(task: Task, inputs: frozenset[str]) -> dict:
-    """The keyword arguments of ``predict`` for this task, restricted to what the model reads."""
-    q: dict = {"task": task.id} if "task" in inputs else {}
-    if "text" in inputs:
-        if not task.question:
-            raise AffvizError("the task has no question", entry=task.id)
-        q["text"] = task.question
-    if "image" in inputs:
-        if task.image is None:
-            raise AffvizError("the task has no interaction image", entry=task.id)
-        q["image"] = load_image(task.image)
-        if "boxes" in inputs:
-            q["boxes"] = {k: v for k, v in (("subject", task.image.subject_box), ("object", task.image.object_box))
-                          if v is not None}
-    if "knowledge" in inputs and task.knowledge is not None:
-        q["knowledge"] = task.knowledge
-    return q
+    """The keyword arguments of ``predict`` for this task, restricted to what the model reads
+    (:func:`affviz.models.base.build_query`: a missing question or image raises ``MissingInput``)."""
+    return build_query(inputs, task=task.id, text=task.question, image=task.image, knowledge=task.knowledge,
+                       entry=task.id)
 
 
 def run_tasks(ds: Dataset, model, tasks: Sequence[Task], *, seeds: Sequence[int] = (0,), progress: bool = True,
@@ -186,42 +174,24 @@ def save_predictions(ds: Dataset, model, out: Path, *, spec: str | None = None, 
 
 
 def checked_scores(name: str, out, n: int, *, entry: object = None) -> np.ndarray:
-    """A model's output as float32 (n,), or an AffvizError naming the model and ``entry`` (the task): not real numbers (complex, objects),
-    the wrong length, NaN / inf, or scores outside [0, 1] (which no metric of the field is defined on)."""
-    try:
-        arr = np.asarray(out)
-    except Exception as exc:  # noqa: BLE001 — whatever a model returned
-        raise AffvizError(f"{name} returned {type(out).__name__}, not an array of scores ({exc})",
-                          entry=entry) from None
-    if arr.dtype.kind not in "fiub":
-        raise AffvizError(f"{name} returned {arr.dtype} values, not real scores in [0, 1]", entry=entry,
-                          fix="return one float score in [0, 1] per point")
-    arr = arr.reshape(-1)
-    if arr.shape[0] != n:
-        raise AffvizError(f"{name} returned {arr.shape[0]} scores (wrong length) for {n} points",
-                          entry=entry)
-    why = unit_range_problem(arr)
-    if why:
-        raise AffvizError(f"{name} returned scores that are not in [0, 1] for {n} points: {why}",
-                          entry=entry, fix="return one score in [0, 1] per point (e.g. a sigmoid)")
-    return arr.astype(np.float32)
+    """A model's output as float32 (n,), or an AffvizError naming the model and ``entry`` (the task):
+    :func:`affviz.models.base.check_scores`, the check the viewer runs too."""
+    return check_scores(out, n, who=f"{name} returned", entry=entry)
 
 
 # ------------------------------------------------------------------------------------------------- tables
-def _fmt(v: float, scale: float, digits: int) -> str:
-    return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.{digits}f}"
-
-
-COLUMNS = (("AUC", "auc", 100, 2), ("aIoU", "aiou", 100, 2), ("SIM", "sim", 1, 3), ("MAE", "mae", 1, 3))
+# (column name, metric, scale, decimals) of the printed tables: core.metrics.PRINTED, in its order.
+COLUMNS = tuple((name, key, scale, digits) for key, (name, scale, digits) in PRINTED.items())
 
 
 def _cells(t: dict) -> list[str]:
-    return [_fmt(t[key], scale, digits) for _, key, scale, digits in COLUMNS] + [str(t["n"])]
+    return [format_metric(key, t[key], missing="nan") for _, key, _, _ in COLUMNS] + [str(t["n"])]
 
 
 def _render(header: list[str], rows: list[list[str]]) -> list[str]:
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+    def line(r: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
     return [line(header), *(line(r) for r in rows)]
 
 
@@ -260,8 +230,8 @@ def format_tables(evs: Evaluation | Sequence[Evaluation], *, by: Sequence[str] =
         out += ["", f"per {key}:", *_render(header, rows)]
     for e in evs:
         if e.skipped:
-            out += ["", f"{e.model}: skipped {len(e.skipped)} tasks, e.g. {e.skipped[0]['task']}: "
-                        f"{e.skipped[0]['reason']}"]
+            out += ["", (f"{e.model}: skipped {len(e.skipped)} tasks, e.g. {e.skipped[0]['task']}: "
+                         f"{e.skipped[0]['reason']}")]
     return "\n".join(out)
 
 
@@ -332,10 +302,11 @@ class NoiseSweep:
 
     def format(self) -> str:
         head = ["rho", *(f"{m} AUC" for m in self.results)]
-        rows = [[f"{rho:.2f}", *(_fmt(evs[i].tables["overall"]["auc"] if evs[i].rows else math.nan, 100, 2)
+        rows = [[f"{rho:.2f}", *(format_metric("auc", evs[i].tables["overall"]["auc"] if evs[i].rows else None,
+                                               missing="nan")
                                  for evs in self.results.values())] for i, rho in enumerate(self.rhos)]
-        return "\n".join([f"noise sweep: a fraction rho of each object's points moved by {self.offset:g} x its "
-                          "radius (QueryMe protocol); AUC x 100", *_render(head, rows)])
+        return "\n".join([(f"noise sweep: a fraction rho of each object's points moved by {self.offset:g} x its "
+                           "radius (QueryMe protocol); AUC x 100"), *_render(head, rows)])
 
     def plot(self, path: Path) -> Path:
         """AUC against rho, one line per model, as a PNG."""
@@ -378,6 +349,6 @@ def noise_sweep(ds: Dataset, models: Sequence, *, split: str | None, seeds: Sequ
                               fix="give the model itself to --noise-sweep")
         results[model.name] = [
             evaluate(ds, model, split=split, seeds=seeds, progress=progress, desc=f"{model.name} rho={rho:.2f}",
-                     points_of=lambda task, pts, rho=rho: perturb_points(pts, rho, offset, key=task.id))
+                     points_of=lambda task, pts, rho=rho: perturb_points(pts, rho, offset, key=task.id))  # type: ignore[misc]  # mypy#15459
             for rho in rhos]
     return NoiseSweep(tuple(rhos), offset, results)

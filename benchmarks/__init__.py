@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer")
-BENCHMARKS: dict[str, Callable[..., list["Result"]]] = {}
+BENCHMARKS: dict[str, Callable[..., list[Result]]] = {}
 
 
 @dataclass

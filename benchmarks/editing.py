@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from affviz.benchmarks import Result, benchmark, timed
-from affviz.core.editing import Camera, EditSession, PointIndex, box_select, brush, pick_ray, smooth, visible_mask
+from affviz.core.editing import Camera, PointIndex, UndoStack, box_select, brush, pick_ray, smooth, visible_mask
 
 
 def mug(n: int, *, rng: np.random.Generator) -> np.ndarray:
@@ -41,7 +41,8 @@ def mug(n: int, *, rng: np.random.Generator) -> np.ndarray:
     out[k] = np.c_[r * np.cos(a), r * np.sin(a), np.zeros(k.sum())]
     k = parts == 2
     u, v = rng.uniform(0, 2 * np.pi, k.sum()), rng.uniform(0, 2 * np.pi, k.sum())
-    out[k] = np.c_[0.6 + (0.25 + 0.05 * np.cos(v)) * np.cos(u), 0.05 * np.sin(v), 0.5 + (0.25 + 0.05 * np.cos(v)) * np.sin(u)]
+    tube = 0.25 + 0.05 * np.cos(v)
+    out[k] = np.c_[0.6 + tube * np.cos(u), 0.05 * np.sin(v), 0.5 + tube * np.sin(u)]
     return out.astype(np.float32)
 
 
@@ -60,15 +61,16 @@ def editing(*, quick: bool = False) -> list[Result]:
             index = PointIndex(pts)
             builds.append((time.perf_counter() - t) * 1e3)
             t = time.perf_counter()
-            index.neighbors
-            index.graph
+            _ = index.neighbors, index.graph  # both properties build on first read
             knns.append((time.perf_counter() - t) * 1e3)
         radius = 0.05 * index.size
         values = rng.random(n).astype(np.float32)
         centers = rng.integers(0, n, dabs)
         touched: list[int] = []
 
-        def dab_loop(mode: str, session: EditSession | None = None):
+        # The closures below run within this iteration; their loop variables are bound as defaults all the same.
+        def dab_loop(mode: str, session: UndoStack | None = None, *, values=values, centers=centers, index=index,
+                     radius=radius, touched=touched):
             out = []
             v = values
             for c in centers:
@@ -87,7 +89,7 @@ def editing(*, quick: bool = False) -> list[Result]:
                               extra={"points": n, "radius": radius,
                                      "touched_median": float(np.median(touched))}))
         results.append(Result(f"editing-dab-smooth-{tag}", "ms", dab_loop("smooth"), target=target))
-        session = EditSession(values)
+        session = UndoStack(values)
         samples = dab_loop("set", session)
         results.append(Result(f"editing-dab+undo-record-{tag}", "ms", samples, target=target,
                               extra={"history_bytes": session.nbytes}))
@@ -96,15 +98,17 @@ def editing(*, quick: bool = False) -> list[Result]:
         cam = Camera.look_at((2.0, -2.5, 1.8), index.center, fov=0.9, aspect=16 / 9)
         rays = [cam.ray(uv) for uv in rng.uniform(0.35, 0.65, (30 if quick else 100, 2))]
         it = iter(rays * 2)
-        results.append(Result(f"editing-pick-{tag}", "ms", timed(lambda: pick_ray(index, *next(it)), repeat=len(rays))))
+        results.append(Result(f"editing-pick-{tag}", "ms", timed(lambda index=index, it=it: pick_ray(index, *next(it)),
+                                                                 repeat=len(rays))))
         results.append(Result(f"editing-visible-{tag}", "ms",
-                              timed(lambda: visible_mask(index, cam), repeat=3 if quick else 5),
+                              timed(lambda index=index, cam=cam: visible_mask(index, cam), repeat=3 if quick else 5),
                               extra={"one_time": "per camera pose"}))
         results.append(Result(f"editing-box-select-{tag}", "ms",
-                              timed(lambda: box_select(index, (0.3, 0.3), (0.7, 0.7), camera=cam),
+                              timed(lambda index=index, cam=cam: box_select(index, (0.3, 0.3), (0.7, 0.7), camera=cam),
                                     repeat=10 if quick else 30)))
         results.append(Result(f"editing-smooth-channel-{tag}", "ms",
-                              timed(lambda: smooth(values, index, iterations=1), repeat=5 if quick else 20)))
+                              timed(lambda values=values, index=index: smooth(values, index, iterations=1),
+                                    repeat=5 if quick else 20)))
         results.extend(_draft_append(values, tag, repeat=30 if quick else 200))
     results.extend(_click_to_pane(repeat=4 if quick else 10))
     return results
@@ -140,7 +144,8 @@ def _draft_append(values: np.ndarray, tag: str, *, repeat: int) -> list[Result]:
         shutil.rmtree(folder, ignore_errors=True)
     return [Result(f"editing-fsync-floor-{tag}", "ms", floor, extra={"folder": tempfile.gettempdir()}),
             Result(f"editing-draft-append-{tag}", "ms", out, target="<= 5 ms p95",
-                   baseline=f"editing-fsync-floor-{tag}", extra={"points": int(values.size), "folder": tempfile.gettempdir(), "synchronous": "FULL"})]
+                   baseline=f"editing-fsync-floor-{tag}",
+                   extra={"points": int(values.size), "folder": tempfile.gettempdir(), "synchronous": "FULL"})]
 
 
 def _click_to_pane(*, repeat: int) -> list[Result]:

@@ -112,7 +112,8 @@ def models(*, quick: bool = False) -> list[Result]:
                               target="p50 <= 100 ms", extra=dict(extra, what="image -> heatmap, EfficientNet-Lite0 "
                                                                  "included (an image never seen before)")))
         results.append(Result("default-image cached image", "ms",
-                              timed(lambda: image_model.predict(pts, image=image, boxes=boxes), repeat=repeat, warmup=warmup),
+                              timed(lambda: image_model.predict(pts, image=image, boxes=boxes),
+                                    repeat=repeat, warmup=warmup),
                               extra=dict(extra, what="the same image again (features cached)")))
     finally:
         torch.set_num_threads(old)

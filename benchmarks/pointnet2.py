@@ -2,7 +2,7 @@
 
 One 2048-point sample (the surface of a mug-like shape normalised to the unit sphere, as the datasets' objects), eval
 mode, no grad, 2 CPU threads, every FPS starting at index 0; the two are called alternately so that both see the same
-machine load. Target (MODELS.md): several times faster than the reference (which takes 230-270 ms here).
+machine load. Target (docs/models.md §5): several times faster than the reference (which takes 230-270 ms here).
 """
 from __future__ import annotations
 

@@ -3,8 +3,8 @@
 Random weights (no checkpoint is needed to time them), RoBERTa at roberta-base size built from a config
 (:func:`affviz.benchmarks.fixtures.write_roberta_folder`; its tokenizer's vocabulary is tiny, which changes the size of
 the embedding table, not the time). "new" queries have never been seen (the text encoders run); "repeated" ones are
-the official protocol's later passes over the same query (PointRefer and GREAT keep the text features). MODELS.md
-gives the reference code on this kind of machine: PointRefer 400-450 ms, IAG-Net 320-380 ms.
+the official protocol's later passes over the same query (PointRefer and GREAT keep the text features).
+docs/models.md §5 gives the reference code on this kind of machine: PointRefer 400-450 ms, IAG-Net 320-380 ms.
 Threads: torch's default unless ``AFFVIZ_BENCH_THREADS`` is set.
 """
 from __future__ import annotations

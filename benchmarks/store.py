@@ -109,7 +109,8 @@ def laso_write(*, quick: bool = False) -> list[Result]:
 
 @benchmark("journal")
 def journal(*, quick: bool = False) -> list[Result]:
-    """One journaled edit (durable in SQLite/WAL, file write-back deferred) on a 2048-point sample (target p95 < 20 ms)."""
+    """One journaled edit (durable in SQLite/WAL, file write-back deferred) on a 2048-point sample (target p95 <
+    20 ms)."""
     from affviz import open_dataset
 
     tmp = Path(tempfile.mkdtemp(prefix="affviz-bench-"))

@@ -344,6 +344,7 @@ def viewer(*, quick: bool = False) -> list[Result]:
         Result("viewer/switch-2048", "ms", small, target="<= 30 ms p50", extra={"points": 2048, "panes": 3}),
         Result("viewer/switch-100k", "ms", large, target="<= 150 ms p50", extra={"points": 100_000, "panes": 3}),
         Result("viewer/question-roundtrip", "ms", rt, extra={"points": 2048, "panes": 3}),
-        Result("viewer/orbit-to-frames", "ms", orbit, extra={"points": 2048, "panes": 4, "updates": len(orbit),
-                                                             "measured": "camera message arrival -> pane poses queued"}),
+        Result("viewer/orbit-to-frames", "ms", orbit,
+               extra={"points": 2048, "panes": 4, "updates": len(orbit),
+                      "measured": "camera message arrival -> pane poses queued"}),
     ]

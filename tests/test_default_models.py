@@ -17,6 +17,7 @@ import torch
 
 from affviz.models.registry import create_model, list_models
 from affviz.paths import MODEL_WEIGHTS
+from tests.hang import HANG_S
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -124,7 +125,7 @@ def test_both_models_run_with_networking_disabled(tmp_path):
     cmd = [sys.executable, "-c", _OFFLINE, str(Path(__file__).parent)]
     if _unshare_works():
         cmd = ["unshare", "-n", *cmd]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=HANG_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
     res = json.loads(line[len("RESULT "):])

@@ -172,3 +172,31 @@ def test_empty_contact_still_renders(mug):
     mesh, _, _ = mug
     img, sb, ob = render_interaction(mesh.vertices, mesh.faces, np.zeros((0, 3)), "grasp", view=0, size=96)
     assert img.size == (96, 96) and _inside(sb, 96) and _inside(ob, 96)
+
+
+# ------------------------------------------------------------------------------------------ the planner table
+def test_every_affordance_word_names_a_planner_and_the_demo_needs_no_fallback():
+    from affviz.demo.render.planners import PLANNER_OF, PLANNERS
+    from affviz.demo.specs import SELECTION
+
+    assert set(PLANNER_OF.values()) <= set(PLANNERS)
+    assert set(PLANNERS) <= set(PLANNER_OF.values())      # no planner unreachable
+    demo = {a for spec in SELECTION for a in spec.affordances}
+    assert demo and demo <= set(PLANNER_OF), demo - set(PLANNER_OF)
+
+
+def test_the_table_decides_who_stages_an_affordance(mug, monkeypatch):
+    from affviz.demo.render import planners
+
+    mesh, _, contact = mug
+    staged = []
+
+    def plan_wave(scene):      # a new action: a flat palm, recorded
+        staged.append(scene.affordance)
+        planners.plan_palm(scene)
+
+    monkeypatch.setitem(planners.PLANNERS, "wave", plan_wave)
+    monkeypatch.setitem(planners.PLANNER_OF, "wave", "wave")
+    r = render_debug(mesh.vertices, mesh.faces, contact, " Wave", view=0, size=96, seed=1)
+    assert staged == [" Wave"] and (r["agent_cov"] > 0.5).sum() > 30
+    assert planners.planner_for("never-heard-of") is planners.plan_fallback

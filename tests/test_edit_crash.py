@@ -21,11 +21,12 @@ import pytest
 import affviz
 from tests.edit_crash_driver import KEY, sha
 from tests.fixtures import laso as fx_laso
+from tests.hang import HANG_S
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_and_kill(root: Path, *, seed: int, acks: int, timeout: float = 120.0) -> list[str]:
+def run_and_kill(root: Path, *, seed: int, acks: int, timeout: float = HANG_S) -> list[str]:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
     proc = subprocess.Popen([sys.executable, "-m", "tests.edit_crash_driver", str(root), "--seed", str(seed)],
@@ -46,11 +47,11 @@ def run_and_kill(root: Path, *, seed: int, acks: int, timeout: float = 120.0) ->
         assert enough.wait(timeout), "the driver acknowledged too few operations:\n" + "\n".join(lines[-40:])
         assert proc.poll() is None, "the driver stopped by itself:\n" + "\n".join(lines[-40:])
         proc.send_signal(signal.SIGKILL)   # mid-burst: it keeps painting until the signal lands
-        proc.wait(timeout=20)
+        proc.wait(timeout=HANG_S)
     finally:
         if proc.poll() is None:
             proc.kill()
-    t.join(timeout=10)                      # what it wrote before dying is still in the pipe: read all of it
+    t.join(timeout=HANG_S)                  # what it wrote before dying is still in the pipe: read all of it
     return lines
 
 

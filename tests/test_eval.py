@@ -8,6 +8,7 @@ import pytest
 
 from affviz.core.metrics import sample_metrics
 from tests.fixtures import laso as fx_laso
+from tests.hang import HANG_S
 
 
 def hand_tables(out, split):
@@ -26,7 +27,7 @@ def test_eval_json_matches_hand_computation(tmp_path):
     out = fx_laso.make_laso(tmp_path / "laso")
     r = subprocess.run([sys.executable, "-m", "affviz", "eval", str(tmp_path / "laso"), "--model",
                         "tests.plugin_models:height", "--split", "test", "--json"], capture_output=True, text=True,
-                       timeout=120)
+                       timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     [ev] = json.loads(r.stdout)
     rows, overall = hand_tables(out, "test")
@@ -43,10 +44,10 @@ def test_eval_table_prints_auc_and_aiou_times_100(tmp_path):
     out = fx_laso.make_laso(tmp_path / "laso")
     r = subprocess.run([sys.executable, "-m", "affviz", "eval", str(tmp_path / "laso"), "--model",
                         "tests.plugin_models:height", "--split", "test", "--by", "class,affordance"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     _, overall = hand_tables(out, "test")
-    line = next(l for l in r.stdout.splitlines() if l.startswith("height"))
+    line = next(row for row in r.stdout.splitlines() if row.startswith("height"))
     auc, aiou, sim, mae = (float(x) for x in line.split()[1:5])
     assert auc == pytest.approx(overall["auc"] * 100, abs=0.01)
     assert aiou == pytest.approx(overall["aiou"] * 100, abs=0.01)
@@ -57,11 +58,11 @@ def test_eval_table_prints_auc_and_aiou_times_100(tmp_path):
 def test_unknown_model_is_a_clear_error(tmp_path):
     fx_laso.make_laso(tmp_path / "laso")
     r = subprocess.run([sys.executable, "-m", "affviz", "eval", str(tmp_path / "laso"), "--model", "nope"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 2 and "unknown model 'nope'" in r.stderr
 
 
 def test_train_command_reaches_the_training_options():
     r = subprocess.run([sys.executable, "-m", "affviz", "train", "--help"], capture_output=True, text=True,
-                       timeout=120)
+                       timeout=HANG_S)
     assert r.returncode == 0 and "--epochs" in r.stdout and "default-text" in r.stdout

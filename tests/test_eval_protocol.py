@@ -17,18 +17,19 @@ from sklearn.metrics import roc_auc_score
 from affviz.evaluation import perturb_points
 from tests.fixtures import laso as fx_laso
 from tests.fixtures.piad import build_piad
+from tests.hang import HANG_S
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def affviz(*args, env=None, timeout=300):
+def affviz(*args, env=None, timeout=HANG_S):
     r = subprocess.run([sys.executable, "-m", "affviz", *map(str, args)], capture_output=True, text=True,
                        timeout=timeout, cwd=REPO, env={**os.environ, **(env or {})})
     return r
 
 
 def hand_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
-    """FORMATS.md §6 written out plainly, with sklearn for AUC: an independent check of affviz's metrics."""
+    """docs/formats.md §6 written out plainly, with sklearn for AUC: an independent check of affviz's metrics."""
     pred, gt = pred.astype(np.float64), gt.astype(np.float64)
     sim = float(np.sum(np.minimum(pred / (pred.sum() + 1e-12), gt / (gt.sum() + 1e-12))))
     mae = float(np.mean(np.abs(pred - gt)))

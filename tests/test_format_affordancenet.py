@@ -1,4 +1,4 @@
-"""3D AffordanceNet format (FORMATS.md §4): full, partial and rotated samples, tasks, writing back, bad input."""
+"""3D AffordanceNet format (docs/formats.md §4): full, partial and rotated samples, tasks, writing back, bad input."""
 from __future__ import annotations
 
 import pickle

@@ -1,4 +1,4 @@
-"""LASO format (FORMATS.md §1): reading, tasks, the unseen setting, writing back, and bad input."""
+"""LASO format (docs/formats.md §1): reading, tasks, the unseen setting, writing back, and bad input."""
 from __future__ import annotations
 
 import csv
@@ -358,7 +358,7 @@ def test_pickle_with_foreign_classes_is_refused(data):
     assert affviz.open_dataset(root, trusted=True).problems == []
 
 
-def bad_entry_dataset(root: Path, w: dict, index: int, change) -> "affviz.Dataset":
+def bad_entry_dataset(root: Path, w: dict, index: int, change) -> affviz.Dataset:
     anno = w["anno"]["train"]
     change(anno[index])
     dump(root / "anno_train.pkl", anno)

@@ -574,3 +574,23 @@ def test_bad_manifest_entries(ds_root):
     assert any("'empty'" in m and "neither" in m for m in msgs)
     assert any("images[0]" in m and "subject_box" in m for m in msgs)
     assert ds["mug_1"].images[0].subject_box is None and ds["mug_1"].images[0].object_box is not None
+
+
+def test_the_up_axis_comes_from_the_manifest_without_reading_a_sample(ds_root, tmp_path):
+    """The viewer turns objects so the dataset's up points up: the manifest's ``meta.up``, else its first sample's,
+    else z-up; the official datasets are y-up. Reading it loads no sample (the first may be huge, or broken)."""
+    from tests.fixtures.laso import make_laso
+
+    root, _ = ds_root
+    manifest = json.loads((root / "affviz.json").read_text())
+    assert open_native(root).up == "+z"
+    first = manifest["samples"][0]
+    first.setdefault("meta", {})["up"] = "Y"
+    write_manifest(root, manifest)
+    assert open_native(root).up == "+y"
+    manifest["meta"] = {"up": "-x"}
+    (root / first["points"]).write_bytes(b"not an npy file")   # a broken first sample: still opens, still says
+    write_manifest(root, manifest)
+    assert open_native(root).up == "-x"
+    make_laso(tmp_path / "laso")
+    assert affviz.open_dataset(tmp_path / "laso").up == "+y"

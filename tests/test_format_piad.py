@@ -1,4 +1,4 @@
-"""PIAD: reading the official layout, tasks, byte-preserving write-back, and every bad input named in FORMATS.md §2."""
+"""PIAD: reading the official layout, tasks, byte-preserving write-back, and every bad input of docs/formats.md §2."""
 from __future__ import annotations
 
 import difflib

@@ -1,4 +1,4 @@
-"""PIADv2: the official layout, tasks with knowledge text, npy write-back, and the bad inputs of FORMATS.md §3."""
+"""PIADv2: the official layout, tasks with knowledge text, npy write-back, and the bad inputs of docs/formats.md §3."""
 from __future__ import annotations
 
 import json

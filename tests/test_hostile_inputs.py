@@ -25,13 +25,14 @@ import pytest
 import affviz
 from affviz.core.errors import AffvizError, FormatError
 from tests.hostile import CASES, Built, Case, Expect
+from tests.hang import HANG_S
 
 
 def snapshot(roots: list[Path]) -> dict:
     """Every file and folder under ``roots`` (hidden ones too): size, mtime and a digest of the bytes."""
     out = {}
     for root in roots:
-        for folder, dirs, files in os.walk(root):
+        for folder, _dirs, files in os.walk(root):
             out[str(Path(folder))] = "dir"
             for name in files:
                 p = Path(folder) / name
@@ -126,7 +127,7 @@ def serve_every_sample(ds) -> None:
     try:
         port = server.get_port()
         ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                     open_timeout=30)
+                     open_timeout=HANG_S)
 
         def pump() -> None:      # read everything the server sends, as a browser would
             try:
@@ -140,7 +141,7 @@ def serve_every_sample(ds) -> None:
         ws.send(msgspec.msgpack.encode(_messages.ViewerCameraMessage(
             wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 3.0), fov=1.0, near=0.01, far=100.0, image_height=480,
             image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 1.0, 0.0)).as_serializable_dict()))
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + HANG_S  # a hang guard
         while not sessions and time.monotonic() < deadline:
             time.sleep(0.01)
         assert sessions, "the tab never got a session (its first sample failed?)"
@@ -165,7 +166,7 @@ def serve_every_sample(ds) -> None:
         for sid in ds.ids:
             session.guarded(lambda sid=sid: show(sid))()
         assert not unexpected, unexpected
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=HANG_S) as r:
             assert r.status == 200 and b"<html" in r.read(4000).lower()
     finally:
         if ws is not None:
@@ -193,10 +194,11 @@ def test_hostile_input(case: Case, tmp_path, capfd):
         assert "open" not in kinds, "the dataset opened"
         with ds:
             info = describe(ds)                      # what `affviz info` prints
+            checks = {"problem": lambda e: check_problem(e, ds, info), "read": lambda e: check_read(e, ds),
+                      "skip": lambda e: check_skip(e, ds, built), "model": lambda e: check_model_error(e, built),
+                      "box": lambda e: check_box(e, ds)}
             for e in built.expect:
-                {"problem": lambda: check_problem(e, ds, info), "read": lambda: check_read(e, ds),
-                 "skip": lambda: check_skip(e, ds, built), "model": lambda: check_model_error(e, built),
-                 "box": lambda: check_box(e, ds)}[e.kind]()
+                checks[e.kind](e)
             serve_every_sample(ds)
     assert snapshot(watched) == before, "a file changed"
     assert not (built.dataset / ".affviz").exists()

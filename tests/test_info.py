@@ -9,6 +9,7 @@ import numpy as np
 from affviz.core.affordances import canonical
 from tests.fixtures import affordancenet as fx_an, laso as fx_laso, native as fx_native, piad as fx_piad
 from tests.fixtures import piadv2 as fx_piadv2
+from tests.hang import HANG_S
 
 # Runs the real command in a fresh interpreter and reports whether torch or viser got imported.
 PROBE = """
@@ -23,7 +24,7 @@ print(json.dumps({"rc": rc, "info": json.loads(out.getvalue()),
 
 
 def info_json(path):
-    r = subprocess.run([sys.executable, "-c", PROBE, str(path)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", PROBE, str(path)], capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["rc"] == 0
@@ -34,7 +35,7 @@ def info_json(path):
 def test_cli_entry_point_runs(tmp_path):
     fx_laso.make_laso(tmp_path / "laso")
     r = subprocess.run([sys.executable, "-m", "affviz", "info", str(tmp_path / "laso")], capture_output=True,
-                       text=True, timeout=120)
+                       text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     assert "laso dataset" in r.stdout and "no problems found" in r.stdout
 
@@ -47,7 +48,7 @@ def test_laso(tmp_path):
     for split, anno in out["anno"].items():
         assert info["samples_per_split"][split] == len({e["shape_id"] for e in anno})
         assert info["tasks_per_split"][split] == len(anno)
-        for sid, aff in {(e["shape_id"], e["affordance"]) for e in anno
+        for _sid, aff in {(e["shape_id"], e["affordance"]) for e in anno
                          if any(x["mask"].max() >= 0.5 for x in anno
                                 if (x["shape_id"], x["affordance"]) == (e["shape_id"], e["affordance"]))}:
             labelled[aff] += 1
@@ -63,7 +64,7 @@ def test_piad(tmp_path):
     assert info["samples_per_split"] == {"train": len(set(fx.train_ids)), "test": len(set(fx.test_ids))}
     assert info["tasks_per_split"] == {"train": len(fx_piad.TRAIN_IMAGES), "test": len(fx_piad.TEST_IMAGES)}
     labelled = Counter()
-    for sid, arr in fx.arrays.items():
+    for arr in fx.arrays.values():
         for j, name in enumerate(fx_piad.COLUMNS):
             if arr[:, 3 + j].max() >= 0.5:
                 labelled[canonical(name)] += 1
@@ -99,12 +100,12 @@ def test_affordancenet(tmp_path):
     for split, rotate in out["rotate"].items():
         assert info["samples_per_split"][f"rotate/{split}"] == len(rotate) * 2 * 2
     labelled = Counter()
-    for split, full in out["full"].items():
+    for full in out["full"].values():
         for e in full:
             for name, v in e["full_shape"]["label"].items():
                 if (np.asarray(v) >= 0.5).any():
                     labelled[canonical(name)] += 1
-    full_counts = {a: n for a, n in labelled.items()}
+    full_counts = dict(labelled)
     # Partial and rotated copies count as samples too; the full shapes' share must be at least what they hold.
     assert all(info["labelled"][a] >= n for a, n in full_counts.items())
 
@@ -142,6 +143,6 @@ def test_problems_are_listed_with_file_and_entry(tmp_path):
 
 def test_bad_path_gives_an_error_not_a_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "affviz", "info", str(tmp_path / "nope")], capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=HANG_S)
     assert r.returncode == 2
     assert "affviz: error:" in r.stderr and "nope" in r.stderr and "Traceback" not in r.stderr

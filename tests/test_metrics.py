@@ -1,4 +1,4 @@
-"""sample_metrics against a straightforward implementation of FORMATS.md §6 using sklearn's roc_auc_score."""
+"""sample_metrics against a straightforward implementation of docs/formats.md §6 using sklearn's roc_auc_score."""
 import math
 
 import numpy as np

@@ -14,11 +14,13 @@ import pytest
 import affviz
 from affviz.core.errors import ConflictError
 from tests.fixtures import affordancenet as fx_an, laso as fx_laso, native as fx_native
+from tests.hang import HANG_S
 
 # Child: open the dataset, say "ready", wait for the go file, save `rounds` edits of its channel, "ack k" after each.
 SAVER = textwrap.dedent("""
     import os, sys, time, numpy as np, affviz
-    root, sid, aff, proc, rounds, go = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+    root, sid, aff, go = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[6]
+    proc, rounds = int(sys.argv[4]), int(sys.argv[5])
     ds = affviz.open_dataset(root)
     n = ds.sample(sid).num_points
     print("ready", flush=True)
@@ -46,7 +48,7 @@ def _run_children(root: Path, jobs: list[tuple[str, str]], rounds: int, tmp_path
     go.touch()
     acked = []
     for p in procs:
-        out, err = p.communicate(timeout=240)
+        out, err = p.communicate(timeout=HANG_S)
         assert p.returncode == 0, err
         acked.append(max(int(line.split()[1]) for line in out.splitlines() if line.startswith("ack")))
     return acked
@@ -133,7 +135,7 @@ SAVE_ONCE = textwrap.dedent("""
 
 def _save_in_child(root, sid, aff, seed, *, die_before_writing=False) -> int:
     args = [sys.executable, "-c", SAVE_ONCE, str(root), sid, aff, str(seed)] + (["die"] if die_before_writing else [])
-    out = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(args, capture_output=True, text=True, timeout=HANG_S)
     assert out.returncode == 0, out.stderr
     return int(out.stdout.split()[0])
 
@@ -205,7 +207,7 @@ def test_two_processes_saving_from_one_base_version_never_both_succeed(tmp_path)
         go.touch()
         results = []
         for p in procs:
-            out, err = p.communicate(timeout=120)
+            out, err = p.communicate(timeout=HANG_S)
             assert p.returncode == 0, err
             results.append(out.strip())
         outcomes.append(sorted(results))
@@ -255,7 +257,7 @@ def test_the_viewer_hears_of_a_save_made_by_another_process(tmp_path):
     aff = sorted(app.dataset[sid].labels)[0]
     app.dataset.save_labels(sid, aff, np.zeros(app.dataset[sid].num_points))   # this process: not re-announced
     edit_id = _save_in_child(root, sid, aff, 3)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + HANG_S  # a hang guard
     while not heard and time.monotonic() < deadline:
         time.sleep(0.05)
     assert heard and all(h[:2] == (sid, aff) for h in heard) and len(heard) == 1

@@ -13,6 +13,7 @@ import pytest
 import affviz
 from tests.fixtures import affordancenet as fx_an, laso as fx_laso, native as fx_native, piad as fx_piad
 from tests.fixtures import piadv2 as fx_piadv2
+from tests.hang import HANG_S
 
 BUILDERS = {
     "laso": lambda root: fx_laso.make_laso(root),
@@ -82,13 +83,14 @@ def test_sigkill_during_a_burst_of_saves(tmp_path, fmt):
             n = ds.sample(sid).num_points
             got = ds.sample(sid).labels[aff]
             # The acked save, or an unacknowledged later one journaled just before a kill.
-            candidates = [np.random.default_rng(j).random(n).astype(np.float32) for j in (k, k + len(pairs), k + 2 * len(pairs))]
+            candidates = [np.random.default_rng(j).random(n).astype(np.float32)
+                          for j in (k, k + len(pairs), k + 2 * len(pairs))]
             assert any(np.allclose(got, c, atol=1e-6) for c in candidates), (sid, aff, k)
         ds.flush()  # journaled-but-unwritten edits go into the files now
     # No torn file: a fresh process reads every sample from the files alone.
-    check = subprocess.run([sys.executable, "-c", "import sys, affviz; ds = affviz.open_dataset(sys.argv[1]); "
-                            "[ds.sample(i) for i in ds.ids]; print(len(ds))", str(root)],
-                           capture_output=True, text=True, timeout=120)
+    check = subprocess.run([sys.executable, "-c", ("import sys, affviz; ds = affviz.open_dataset(sys.argv[1]); "
+                                                   "[ds.sample(i) for i in ds.ids]; print(len(ds))"), str(root)],
+                           capture_output=True, text=True, timeout=HANG_S)
     assert check.returncode == 0, check.stderr
 
 
@@ -158,7 +160,7 @@ def test_read_only_folder_refuses_and_writes_nothing(tmp_path, make_read_only, f
             ds.save_labels(sid, aff, ds.sample(sid).labels[aff])
     before = snapshot(root)
     make_read_only(root)
-    r = subprocess.run([sys.executable, "-c", RO_CHILD, str(root)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", RO_CHILD, str(root)], capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "REFUSED" in r.stdout and str(root) in r.stdout and "read-only" in r.stdout
     assert snapshot(root) == before

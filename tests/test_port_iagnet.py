@@ -1,8 +1,7 @@
 """The IAG-Net port (affviz.models.iagnet): reference state-dict names, checkpoint round trip through the public
-loader, the reference's preprocessing (boxes, image, points), seeds, and inputs left untouched."""
+loader, the reference's preprocessing (boxes, image, points); the contract every model keeps (seeds, untouched
+inputs) is tests/test_port_contract.py."""
 from __future__ import annotations
-
-import copy
 
 import numpy as np
 import pytest
@@ -132,20 +131,7 @@ def test_wrong_checkpoint_names_the_keys(model, tmp_path):
     assert "bad.pt" in msg
 
 
-def test_output_seeds_and_untouched_inputs(model, query, monkeypatch):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # nothing may need CUDA
-    points, image, boxes = query
-    keep = (points.copy(), image.copy(), copy.deepcopy(boxes))
-    rng_state = torch.get_rng_state()
-    a = model.predict(points, image=image, boxes=boxes, seed=0)
-    b = model.predict(points, image=image, boxes=boxes, seed=0)
-    c = model.predict(points, image=image, boxes=boxes, seed=1)
-    assert a.shape == (2048,) and a.dtype == np.float32
-    assert np.isfinite(a).all() and a.min() >= 0.0 and a.max() <= 1.0
-    assert np.array_equal(a, b)
-    assert not np.array_equal(a, c)  # another seed: other FPS starts
-    assert np.array_equal(points, keep[0]) and np.array_equal(image, keep[1]) and boxes == keep[2]
-    assert torch.equal(torch.get_rng_state(), rng_state)  # the global generator is not used
+# Output shape, range, seeds, untouched inputs and global generators: tests/test_port_contract.py (every model).
 
 
 def test_forward_does_not_scale_the_callers_boxes(model, query):

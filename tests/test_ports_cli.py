@@ -14,6 +14,7 @@ from affviz.benchmarks.fixtures import write_roberta_folder
 from tests.fixtures import laso as fx_laso
 from tests.fixtures.piad import build_piad
 from tests.fixtures.piadv2 import build_piadv2
+from tests.hang import HANG_S
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_ROBERTA = dict(num_hidden_layers=1, hidden_size=32, num_attention_heads=2, intermediate_size=64)
@@ -21,7 +22,7 @@ SMALL_ROBERTA = dict(num_hidden_layers=1, hidden_size=32, num_attention_heads=2,
 
 def affviz(*args, env=None):
     return subprocess.run([sys.executable, "-m", "affviz", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+                          timeout=HANG_S, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
 
 
 def ports(tmp_path: Path):
@@ -71,6 +72,6 @@ def test_missing_text_encoder_says_what_to_place_where(tmp_path):
     ckpt = write_ckpt(tmp_path / "pointrefer.pt")
     env = {k: v for k, v in os.environ.items() if k != "AFFVIZ_ROBERTA"}
     r = subprocess.run([sys.executable, "-m", "affviz", "eval", str(tmp_path / "laso"), "--model",
-                        f"pointrefer={ckpt}"], capture_output=True, text=True, timeout=300, cwd=REPO, env=env)
+                        f"pointrefer={ckpt}"], capture_output=True, text=True, timeout=HANG_S, cwd=REPO, env=env)
     assert r.returncode == 2
     assert "config.json" in r.stderr and "AFFVIZ_ROBERTA" in r.stderr and "--text-encoder" in r.stderr

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tests.hang import HANG_S
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,7 +21,7 @@ def test_readme_model_example_evaluates(tmp_path):
     (tmp_path / "height_model.py").write_text(readme_model())
     script = Path(sys.executable).with_name("affviz")   # the installed console script, run from the model's folder
     r = subprocess.run([str(script), "eval", str(REPO / "static" / "demo"), "--model", "height_model:create",
-                        "--split", "test", "--json"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                        "--split", "test", "--json"], cwd=tmp_path, capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     [ev] = json.loads(r.stdout)
     from affviz.evaluation import evaluate

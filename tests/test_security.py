@@ -23,6 +23,7 @@ from PIL import Image
 
 from tests.fixtures import laso as fx_laso
 from tests.fixtures.security import REPO, RawClient, ServeProcess
+from tests.hang import HANG_S
 
 FROM_TEXT = "(folder or module:factory below)"
 QUESTION_MODEL = "tests.plugin_models:question"
@@ -41,7 +42,7 @@ def saved_predictions(laso_dir, tmp_path_factory) -> Path:
     """``affviz predict`` of the question model on the LASO fixture, in a folder of its own: ``allowed/saved``."""
     out = tmp_path_factory.mktemp("allowed") / "saved"
     r = subprocess.run([sys.executable, "-m", "affviz", "predict", str(laso_dir), "--model", QUESTION_MODEL,
-                        "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
+                        "--out", str(out)], capture_output=True, text=True, timeout=HANG_S, cwd=REPO)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -67,7 +68,7 @@ def add_model_from_page(c: RawClient, choice: str, text: str) -> None:
     c.click(c.widget("GuiButtonMessage", "Add model"))
 
 
-def next_notification(c: RawClient, before: int, *, timeout: float = 60.0) -> tuple[str, str]:
+def next_notification(c: RawClient, before: int, *, timeout: float = HANG_S) -> tuple[str, str]:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         notes = c.notifications()
@@ -207,10 +208,10 @@ def test_a_websocket_from_another_origin_gets_nothing(plain_server):
     for origin in (f"http://127.0.0.1:{port}", f"http://localhost:{port}", None):
         c = RawClient(port, origin=origin, host="localhost" if origin and "localhost" in origin else None)
         c.send_camera()
-        c.widget("GuiButtonMessage", "Add model", timeout=60)
+        c.widget("GuiButtonMessage", "Add model", timeout=HANG_S)
         c.close()
     # The page itself is not served to a rebinding name either.
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=HANG_S)
     conn.request("GET", "/", headers={"Host": f"evil.example:{port}"})
     assert conn.getresponse().status == 403
     conn.close()
@@ -218,7 +219,7 @@ def test_a_websocket_from_another_origin_gets_nothing(plain_server):
 
 
 def http_get(port: int, path: str, headers: dict | None = None) -> tuple[int, dict, bytes]:
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=20)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=HANG_S)
     conn.request("GET", path, headers=headers or {})
     r = conn.getresponse()
     body = r.read()
@@ -233,7 +234,7 @@ def test_beyond_loopback_the_page_and_websocket_need_the_token(laso_dir):
     try:
         token = srv.token
         assert token and len(token) >= 32, srv.output
-        deadline = time.monotonic() + 20      # the line after the address
+        deadline = time.monotonic() + HANG_S  # the line after the address; a hang guard
         while f"http://localhost:{srv.port}/?token={token}" not in srv.output:
             assert time.monotonic() < deadline, srv.output
             time.sleep(0.1)
@@ -290,7 +291,7 @@ def test_the_author_field_cannot_impersonate(tmp_path):
         c.click(c.widget("GuiButtonMessage", "Save"))
         import affviz
 
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + HANG_S  # a hang guard
         edits = []
         while not edits and time.monotonic() < deadline:
             c.pump(0.5)
@@ -358,7 +359,7 @@ def test_the_viser_internals_affviz_relies_on_are_there():
         from websockets.sync.client import connect
 
         with pytest.raises(InvalidStatus):
-            connect(f"ws://127.0.0.1:{server.get_port()}", origin="http://evil.example", open_timeout=10)
+            connect(f"ws://127.0.0.1:{server.get_port()}", origin="http://evil.example", open_timeout=HANG_S)
         import websockets.asyncio.server as ws_server
 
         assert ws_server.serve.__module__ == "websockets.asyncio.server"   # restored after start
@@ -424,7 +425,7 @@ def test_a_planted_resume_snapshot_is_refused_and_does_not_run(tmp_path):
     torch.save({"run": _Payload(str(marker)), "model": {}}, snapshot)
     r = subprocess.run([sys.executable, "-m", "affviz", "train", "default-text", "--dataset", str(ds), "--out",
                         str(out), "--epochs", "1", "--batch", "4", "--threads", "1", "--config", json.dumps(TINY),
-                        "--quiet", "--no-eval", "--resume"], capture_output=True, text=True, timeout=600, cwd=REPO)
+                        "--quiet", "--no-eval", "--resume"], capture_output=True, text=True, timeout=HANG_S, cwd=REPO)
     assert not marker.exists(), "the planted snapshot ran code"
     assert r.returncode == 2, r.stderr[-3000:]
     assert ".default-text.resume.pt" in r.stderr and "refusing the resume snapshot" in r.stderr, r.stderr

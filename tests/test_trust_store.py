@@ -15,6 +15,7 @@ import affviz
 from affviz.core.errors import ReadOnlyError
 from affviz.store.atomic import TMP_MARK
 from tests.fixtures import affordancenet as fx_an, laso as fx_laso, native as fx_native
+from tests.hang import HANG_S
 
 
 def _soft(n, seed=0):
@@ -207,7 +208,7 @@ def test_temp_files_of_a_live_writer_are_left_alone(tmp_path):
         child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
         time.sleep(3)   # the opening waits for the writer to finish (it reads no half-written file) ...
         assert child.poll() is None and live.exists()
-    assert child.communicate(timeout=60)[0].strip() == "opened"
+    assert child.communicate(timeout=HANG_S)[0].strip() == "opened"
     assert live.exists()   # ... and never deletes a temp file a writer may still be using
 
 

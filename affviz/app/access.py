@@ -251,7 +251,8 @@ def start_guarded(guard: AccessGuard, **viser_kwargs):
                 installed.append(True)
             return original(handler, *args, process_request=process_request, **kwargs)
 
-        ws_server.serve = serve
+        # websockets types ``serve`` as a class; it is swapped for this function only while viser starts.
+        ws_server.serve = serve  # type: ignore[assignment]
         try:
             server = viser.ViserServer(**viser_kwargs)
         finally:

@@ -9,6 +9,12 @@ numbers from the server are put into it.
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from affviz.core.editing import Camera, PointIndex
 
 RING_ID = "affviz-brush-cursor"
 
@@ -27,6 +33,22 @@ ring.style.left=(x-d/2)+'px';ring.style.top=(y-d/2)+'px';ring.style.display='blo
 if(!s.installed){s.installed=true;document.addEventListener('pointermove',function(e){s.last=[e.clientX,e.clientY,
 e.target];s.place(e.clientX,e.clientY,e.target);},{passive:true,capture:true});}
 if(s.last){s.place(s.last[0],s.last[1],s.last[2]);}else if(!s.spec){ring.style.display='none';}})()"""
+
+
+def cursor_spec(index: PointIndex, camera: Camera, radius: float) -> dict | None:
+    """What :func:`cursor_html` needs to draw a brush of ``radius`` (a fraction of the object's size) over the points
+    of ``index`` seen by ``camera`` (in the points' frame): their screen box and the brush's radius on screen at
+    their median depth, both as fractions of the canvas; None when no point is in front of the camera."""
+    from affviz.core.editing import project
+
+    uv, depth = project(index, camera)
+    ok = depth > 0
+    if not ok.any():
+        return None
+    lo, hi = np.nanmin(uv[ok], axis=0), np.nanmax(uv[ok], axis=0)
+    z = float(np.median(depth[ok]))
+    r = radius * index.size
+    return {"box": (*lo, *hi), "radius": r / (2 * z * np.tan(camera.fov / 2))}
 
 
 def cursor_html(spec: dict | None) -> str:

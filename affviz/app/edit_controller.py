@@ -12,14 +12,15 @@ from __future__ import annotations
 import threading
 import time
 import uuid
+from collections.abc import Set
 from datetime import datetime
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from affviz.core.editing import (
-    Camera, PointIndex, Step, UndoStack, apply_to_selection, binarize, box_select, brush, fill_region, grow, pick_ray,
-    shrink, smooth,
+    BrushMode, Camera, Falloff, PointIndex, SelectionMode, Step, UndoStack, apply_to_selection, binarize, box_select,
+    brush, fill_region, grow, pick_ray, shrink, smooth,
 )
 from affviz.core.errors import AffvizError
 from affviz.store import Draft, Edit
@@ -54,7 +55,7 @@ class EditController:
     :meth:`end_stroke`.
     """
 
-    def __init__(self, dataset: "Dataset", *, key: str | None = None, author: str = ""):
+    def __init__(self, dataset: Dataset, *, key: str | None = None, author: str = ""):
         self.ds = dataset
         self.key = key or uuid.uuid4().hex
         self.author = author
@@ -83,7 +84,7 @@ class EditController:
     @property
     def values(self) -> np.ndarray:
         """(N,) the current (unsaved) values: a read-only live view."""
-        return self.stack.values
+        return self.require_stack().values
 
     @property
     def dirty(self) -> bool:
@@ -105,7 +106,7 @@ class EditController:
     def can_redo(self) -> bool:
         return self.stack is not None and self.stack.can_redo
 
-    def open(self, sample: "Sample", affordance: str, points: np.ndarray) -> None:
+    def open(self, sample: Sample, affordance: str, points: np.ndarray) -> None:
         """Start editing ``affordance`` of ``sample``; ``points`` (N, 3) in the frame picking rays will be given in
         (the displayed points). Raises ReadOnlyError when the dataset cannot store this channel."""
         aff = self.ds.resolve_affordance(affordance)
@@ -135,8 +136,10 @@ class EditController:
 
     def _number(self, edit_id: int) -> int:
         """The channel's own version number that journal id ``edit_id`` made (0: the original)."""
-        return next((e.version for e in self.ds.channel_history(self.sample_id, self.affordance)
-                     if e.id == edit_id), 0) if edit_id else 0
+        if not edit_id:
+            return 0
+        sid, aff = self.require_channel()
+        return next((e.version or 0 for e in self.ds.channel_history(sid, aff) if e.id == edit_id), 0)
 
     @property
     def tools(self) -> list[str]:
@@ -172,53 +175,67 @@ class EditController:
     def _journal(self, tool: str) -> None:
         """Make the drafts table hold exactly the unsaved state: the values when dirty, nothing when not."""
         t = time.perf_counter()
-        if self.stack.dirty:
-            self.last_draft = self.ds.put_draft(self.key, self.sample_id, self.affordance, self.stack.values,
-                                                base_version=self.base_version, operations=self.unsaved,
-                                                author=self.author or None, tool=tool)
+        stack, (sid, aff) = self.require_stack(), self.require_channel()
+        if stack.dirty:
+            self.last_draft = self.ds.put_draft(self.key, sid, aff, stack.values, base_version=self.base_version,
+                                                operations=self.unsaved, author=self.author or None, tool=tool)
         else:
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
+            self.ds.discard_draft(self.key, sid, aff)
             self.last_draft = None
         self.journal_ms.append((time.perf_counter() - t) * 1e3)
 
-    def _require(self) -> UndoStack:
+    def require_stack(self) -> UndoStack:
+        """The open channel's undo stack; AffvizError (a message for the page) when nothing is being edited."""
         if self.stack is None:
             raise AffvizError("not editing: tick 'Edit labels' first")
         return self.stack
 
+    def require_index(self) -> PointIndex:
+        """The edited points' index (open channels only)."""
+        if self.index is None:
+            raise AffvizError("not editing: tick 'Edit labels' first")
+        return self.index
+
+    def require_channel(self) -> tuple[str, str]:
+        """(sample id, affordance) of the open channel."""
+        if self.sample_id is None or self.affordance is None:
+            raise AffvizError("not editing: tick 'Edit labels' first")
+        return self.sample_id, self.affordance
+
     def _step(self, new_values: np.ndarray, tool: str, indices: np.ndarray | None = None, note: str = "") -> bool:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             depth = len(s.history)
             return self._changed(s.apply(new_values, tool=tool, indices=indices, note=note), tool, depth_before=depth)
 
     # --- picking -------------------------------------------------------------------------------------------
     def pick(self, origin, direction, *, tolerance: float | None = None) -> int | None:
         """The point a ray (in the edited points' frame) hits, or None."""
-        return pick_ray(self.index, origin, direction, tolerance=tolerance)
+        return pick_ray(self.require_index(), origin, direction, tolerance=tolerance)
 
     def visible(self, camera: Camera | None) -> np.ndarray | None:
-        return self.index.visible(camera) if camera is not None else None
+        return self.require_index().visible(camera) if camera is not None else None
 
     # --- brush ---------------------------------------------------------------------------------------------
     def begin_stroke(self, tool: str = "brush") -> None:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             if self._stroke is not None:
                 self.end_stroke()
             self._stroke_depth = len(s.history)
             s.begin_group(tool)
             self._stroke = tool
 
-    def dab(self, center, *, radius: float, strength: float = 1.0, value: float = 1.0, falloff: str = "smooth",
-            mode: str = "set", mask: np.ndarray | None = None) -> np.ndarray:
+    def dab(self, center, *, radius: float, strength: float = 1.0, value: float = 1.0, falloff: Falloff = "smooth",
+            mode: BrushMode = "set", mask: np.ndarray | None = None) -> np.ndarray:
         """One dab at ``center`` (a point index or a (3,) position); ``radius`` is a fraction of the object's size
         (bounding-box diagonal). Inside a stroke it joins the stroke; alone it is one journaled step. Returns the
         touched indices."""
         with self.lock:
-            s = self._require()
-            new, idx = brush(s.values, self.index, center, radius=radius * self.index.size, strength=strength,
-                             value=value, falloff=falloff, mode=mode, mask=mask)
+            s = self.require_stack()
+            index = self.require_index()
+            new, idx = brush(s.values, index, center, radius=radius * index.size, strength=strength, value=value,
+                             falloff=falloff, mode=mode, mask=mask)
             if self._stroke is not None:
                 s.apply(new, tool=self._stroke, indices=idx)
             else:
@@ -241,8 +258,8 @@ class EditController:
     def select_box(self, screen_min, screen_max, *, camera: Camera, visible_only: bool = True) -> int:
         """Replace the selection by the points in a screen rectangle (``camera`` in the points' frame)."""
         with self.lock:
-            self._require()
-            sel = box_select(self.index, screen_min, screen_max, camera=camera, visible_only=visible_only)
+            self.require_stack()
+            sel = box_select(self.require_index(), screen_min, screen_max, camera=camera, visible_only=visible_only)
             self.selection = sel if sel.any() else None
             return int(sel.sum())
 
@@ -253,13 +270,13 @@ class EditController:
     def grow_selection(self, steps: int = 1) -> int:
         with self.lock:
             if self.selection is not None:
-                self.selection = grow(self.selection, self.index, steps=steps)
+                self.selection = grow(self.selection, self.require_index(), steps=steps)
             return self.selected
 
     def shrink_selection(self, steps: int = 1) -> int:
         with self.lock:
             if self.selection is not None:
-                sel = shrink(self.selection, self.index, steps=steps)
+                sel = shrink(self.selection, self.require_index(), steps=steps)
                 self.selection = sel if sel.any() else None
             return self.selected
 
@@ -267,10 +284,10 @@ class EditController:
     def selected(self) -> int:
         return int(self.selection.sum()) if self.selection is not None else 0
 
-    def apply_selection(self, mode: str, value: float = 1.0) -> bool:
+    def apply_selection(self, mode: SelectionMode, value: float = 1.0) -> bool:
         """Set / add / subtract ``value`` on the selected points, or clear them (mode "clear")."""
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             if self.selection is None:
                 raise AffvizError("nothing is selected: shift-drag a box over the ground-truth pane first")
             new, idx = apply_to_selection(s.values, self.selection, mode=mode, value=value)
@@ -280,26 +297,26 @@ class EditController:
     def smooth(self, *, iterations: int = 1, alpha: float = 0.5) -> bool:
         """Laplacian smoothing of the channel (of the selection only, when there is one)."""
         with self.lock:
-            s = self._require()
-            return self._step(smooth(s.values, self.index, iterations=iterations, alpha=alpha, mask=self.selection),
-                              "smooth")
+            s = self.require_stack()
+            return self._step(smooth(s.values, self.require_index(), iterations=iterations, alpha=alpha,
+                                     mask=self.selection), "smooth")
 
     def binarize(self, threshold: float) -> bool:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             return self._step(binarize(s.values, threshold=threshold), "binarize", note=f"at {threshold:g}")
 
     def fill(self, seed: int, *, threshold: float, value: float) -> bool:
         """Bucket fill: the connected region of ``seed`` on its side of ``threshold`` becomes ``value``."""
         with self.lock:
-            s = self._require()
-            new, idx = fill_region(s.values, self.index, seed, threshold=threshold, value=value)
+            s = self.require_stack()
+            new, idx = fill_region(s.values, self.require_index(), seed, threshold=threshold, value=value)
             return self._step(new, "fill", idx)
 
     def set_values(self, values: np.ndarray, tool: str, note: str = "") -> bool:
         """Replace the whole channel (copy from another affordance, a model's prediction, reset) as one step."""
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             v = np.clip(np.asarray(values, dtype=np.float64).reshape(-1), 0.0, 1.0)
             if v.shape != (s.n,):
                 raise AffvizError(f"{tool}: got {v.shape[0]} values for an object with {s.n} points")
@@ -307,13 +324,13 @@ class EditController:
 
     def reset_to_saved(self) -> bool:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             return self._step(s.saved, "reset")
 
     # --- undo / redo ---------------------------------------------------------------------------------------
     def undo(self) -> bool:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             if self._stroke is not None:
                 self.end_stroke()
             e = s.undo()
@@ -323,7 +340,7 @@ class EditController:
 
     def redo(self) -> bool:
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             e = s.redo()
             if e is not None:
                 self._journal("redo")
@@ -334,33 +351,36 @@ class EditController:
         """Write the values into the dataset (journal first, then the format's own file). Raises ConflictError when
         someone saved the channel since editing began (unless ``overwrite``); None when there was nothing to save."""
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             if self._stroke is not None:
                 self.end_stroke()
             if not s.dirty and not overwrite:
                 return None
             values = s.values.copy()
-            edit = self.ds.save_labels(self.sample_id, self.affordance, values, author=self.author or None,
-                                       note=note or None, tool=", ".join(self.tools) or "edit",
+            sid, aff = self.require_channel()
+            edit = self.ds.save_labels(sid, aff, values, author=self.author or None, note=note or None,
+                                       tool=", ".join(self.tools) or "edit",
                                        expected_version=None if overwrite else self.base_version)
             s.mark_saved()
             self.base_version, self.base_number = edit.id, edit.version or self._number(edit.id)
             self._saved_depth, self._off_path = len(s.history), 0
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
+            self.ds.discard_draft(self.key, sid, aff)
             self.last_draft = None
             return edit
 
-    def reload(self, sample: "Sample") -> None:
-        """Take the saved values (someone else's save) as the new start: the unsaved edits and their history go."""
+    def reload(self, sample: Sample | None = None) -> None:
+        """Take the saved values (someone else's save) as the new start: the unsaved edits and their history go.
+        They are read from the dataset again (``sample``, the caller's copy, is not needed)."""
         with self.lock:
             if self.stack is None:
                 return
-            self.base_version, values = self._saved(self.sample_id, self.affordance)
+            sid, aff = self.require_channel()
+            self.base_version, values = self._saved(sid, aff)
             self.base_number = self._number(self.base_version)
             self.stack = UndoStack(values)
             self._stroke = None
             self._saved_depth, self._off_path = 0, 0
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
+            self.ds.discard_draft(self.key, sid, aff)
             self.last_draft = None
 
     def discard(self) -> None:
@@ -371,11 +391,11 @@ class EditController:
             if self._stroke is not None:
                 self.end_stroke()
             self.reset_to_saved()
-            self.ds.discard_draft(self.key, self.sample_id, self.affordance)
+            self.ds.discard_draft(self.key, *self.require_channel())
             self.last_draft = None
 
     # --- recovery ------------------------------------------------------------------------------------------
-    def recoverable(self, sample: "Sample", affordance: str, *, exclude: set[str] = frozenset()
+    def recoverable(self, sample: Sample, affordance: str, *, exclude: Set[str] = frozenset()
                     ) -> tuple[Draft, np.ndarray] | None:
         """The newest draft of this channel that is not being edited — left by a session not in ``exclude`` (the
         other live tabs), or by this one before it stopped editing — and that differs from the saved values; drafts
@@ -404,7 +424,7 @@ class EditController:
         """Adopt another session's draft: its values become one undoable step here, with its version as the base
         (so a save conflicts if someone saved since); it is re-journaled under this key before the old one goes."""
         with self.lock:
-            s = self._require()
+            s = self.require_stack()
             if (draft.sample_id, draft.affordance) != (self.sample_id, self.affordance):
                 raise AffvizError("that draft belongs to another sample or affordance")
             depth = len(s.history)

@@ -93,6 +93,7 @@ def grid(n: int, width: int, height: int) -> Grid:
         size = min(0.94 * cw, ch - LABEL_LINES * LINE_PX - LEGEND_PX - 14)
         if best is None or size > best[0] + 1e-9:
             best = (size, cols, rows)
+    assert best is not None, "one column always fits"   # (rows = n: never skipped)
     size, cols, rows = best
     size = max(size, 16.0)
     cw, ch = free / cols, avail_h / rows

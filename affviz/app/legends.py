@@ -9,7 +9,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from affviz.core import colormaps as cm
 
-HEIGHT = 40          # pixels of a legend picture (drawn at about a third of this on screen at zoom 1: crisp when zoomed)
+HEIGHT = 40          # pixels of a legend picture (about a third of this on screen at zoom 1: crisp when zoomed)
 BAR = 360            # width of the colour bar itself
 INK = (40, 40, 40)
 

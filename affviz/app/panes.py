@@ -68,7 +68,7 @@ def pane_key(name: str) -> str:
     return re.sub(r"[^a-zA-Z0-9_-]+", "_", name)
 
 
-def _centre_radius(points: np.ndarray) -> tuple[np.ndarray, float]:
+def centre_radius(points: np.ndarray) -> tuple[np.ndarray, float]:
     """A sphere around the points: about the centroid or the bounding box's centre, whichever is smaller (the
     smaller the sphere, the larger the object in its pane)."""
     pts = np.asarray(points)
@@ -81,12 +81,13 @@ def _centre_radius(points: np.ndarray) -> tuple[np.ndarray, float]:
         radius = float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
         if best is None or radius < best[1]:
             best = (centre, radius)
+    assert best is not None  # the loop ran
     return best[0], best[1] or 1.0
 
 
 def normalise(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and scale to the unit sphere for display (the stored points are never changed)."""
-    centre, radius = _centre_radius(points)
+    centre, radius = centre_radius(points)
     return ((np.asarray(points) - centre) / radius).astype(np.float32), radius
 
 
@@ -164,11 +165,11 @@ class Panes:
         self._pan = np.zeros(2)               # tan units, from the user's right-drags
         self._look_at: np.ndarray | None = None
         self._placed: dict = {}               # per pane key: its frame's pose and its children's offsets
-        self._placed_for = None
+        self._placed_for: tuple | None = None   # (grid, zoom, pan, fov, order) they were placed for
         self._children_stale = False
         self._object_pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.latencies: deque[float] = deque(maxlen=2000)  # ms: a camera message's arrival → its pane poses queued
-        self._light = None
+        self._light: viser.AmbientLightHandle | None = None
         self._lock = threading.RLock()
         client.camera.on_update(self._on_camera)
 
@@ -176,7 +177,7 @@ class Panes:
     @_serialised
     def set_object(self, points: np.ndarray, mesh: Mesh | None) -> None:
         """A new object: its points (as stored) and optional mesh, both shown in the same normalised pose."""
-        centre, radius = _centre_radius(points)  # once: this runs on every sample switch (100k points: ~10 ms)
+        centre, radius = centre_radius(points)  # once: this runs on every sample switch (100k points: ~10 ms)
         self._points = ((np.asarray(points) - centre) / radius).astype(np.float32)
         self._mesh = None
         self._surface = None
@@ -188,7 +189,9 @@ class Panes:
     # --- drawing -----------------------------------------------------------------------------------------
     def colors_of(self, view: View, style: Style) -> np.ndarray:
         if view.kind == "colors":
+            assert view.colors is not None  # a "colors" view carries them
             return view.colors
+        assert view.values is not None  # a "scores" or "diff" view carries them
         if view.kind == "diff":
             return cm.diverging(view.values)
         if style.binarize:
@@ -259,6 +262,7 @@ class Panes:
                 h["mesh"].visible = style.show_mesh and not style.hide_far_side
         if style.hide_far_side and "surface" not in h:
             if self._surface is None:
+                assert self._points is not None  # a sample is shown
                 self._surface = surface(self._points, self._mesh)
             if len(self._surface[1]):
                 h["surface"] = scene.add_mesh_simple(f"{base}/object/surface", *self._surface, color=SURFACE_COLOR,
@@ -266,6 +270,7 @@ class Panes:
         elif not style.hide_far_side and "surface" in h:
             h.pop("surface").remove()
         # The title, its caption and the question, wrapped to the cell; the scale under the object.
+        assert self._grid is not None  # laid out before anything is drawn
         cell = self._grid.cells[i]
         narrow = lay.thumb_px(cell) + 6 if view.image is not None else 0.0   # keep the text clear of the picture
         chars = max(8, int((cell.x1 - cell.x0 - 2 * narrow - 8) / lay.CHAR_PX))
@@ -331,6 +336,7 @@ class Panes:
     def _place(self, width: int, height: int, fov: float) -> None:
         """Each pane's pose in the camera's frame for the current grid, zoom and pan (they change only with those)."""
         g = self._grid
+        assert g is not None  # laid out first
         k = np.tan(fov / 2) / (height / 2)                   # tan units per pixel
         gc = lay.to_tan(np.array(g.centre), width, height, fov)
         zoom = lambda t: gc + self._zoom * (t - gc) + self._pan  # noqa: E731 — about the grid's centre
@@ -344,7 +350,8 @@ class Panes:
             c, z, q = cells[i], pos[i, 2], _q(turn[i])
             back = q.inverse()
 
-            def local(px, py):  # a pixel of the grid (zoom 1) → the pane frame's coordinates, at the object's depth
+            # A pixel of the grid (zoom 1) → the pane frame's coordinates, at the object's depth (this pane's).
+            def local(px, py, back=back, z=z, i=i):
                 t = zoom(lay.to_tan(np.array([px, py]), width, height, fov))
                 return tuple(float(v) for v in back @ (np.array([t[0], t[1], 1.0]) * z - pos[i]))
 
@@ -410,7 +417,7 @@ class Panes:
         except Exception:  # noqa: BLE001 — no camera message yet
             p, q_cam, look = np.array([0.0, -D_FIT, 0.0]), _q((1.0, 0.0, 0.0, 0.0)), np.zeros(3)
         width, height, fov = self._camera_size()
-        if (width, height) != (self._grid.width, self._grid.height):
+        if self._grid is None or (width, height) != (self._grid.width, self._grid.height):
             self._relayout()
         dist = float(np.linalg.norm(look - p)) or D_FIT
         if self._look_at is not None and not np.allclose(look, self._look_at):
@@ -484,7 +491,7 @@ class Panes:
         self._pan = np.zeros(2)
         cam.min_orbit_distance = D_FIT / ZOOM[1]
         cam.max_orbit_distance = D_FIT / ZOOM[0]
-        cam.up_direction = tuple(float(v) for v in self._up_vector())
+        cam.up_direction = np.asarray(self._up_vector(), dtype=np.float64)
         cam.position = tuple(look + D_FIT * d)   # viser moves look_at with position, so set look_at after it
         cam.look_at = tuple(look)
         self._look_at = look
@@ -530,7 +537,7 @@ class Panes:
             if index is not None and self._points is not None:
                 h["marker"] = self.client.scene.add_label(
                     f"/panes/{key}/object/marker", "✚", anchor="center-center", font_size_mode="screen",
-                    font_screen_scale=1.4, position=tuple(float(v) for v in self._points[index]))
+                    font_screen_scale=1.4, position=self._points[index].astype(np.float64))
 
     @property
     def order(self) -> list[str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from affviz.app import access
+from affviz.app import access, viser_patches
 from affviz.app.tab import Tab
 from affviz.app.text import scrub_paths
 from affviz.app.tables import DatasetTables
@@ -21,37 +21,59 @@ from affviz.core.errors import AffvizError
 from affviz.core.sample import InteractionImage, Sample, Task
 from affviz.formats import Dataset, open_dataset
 from affviz.formats.dataset import OUTSIDE
+from affviz.models.base import GroundingModel
 from affviz.paths import DEMO_DATASET
 
+viser_patches.install()   # before any viser server: messages are queued from threads
+
 DEFAULT_MODELS = ("default-text", "default-image")
-# ShapeNet/PartNet-derived datasets are y-up; the native format says so in its manifest (default z-up).
-UP = {"laso": "+y", "piad": "+y", "piadv2": "+y", "affordancenet": "+y"}
 
 
 class ModelSlot:
-    """One model shared by every tab: loaded once, in the background; one prediction at a time."""
+    """One model shared by every tab: loaded once, in the background (:meth:`start`); one prediction at a time.
 
-    def __init__(self, spec: str):
+    Until it has loaded, ``name`` is the spec's name and ``inputs`` is empty; then they are the model's own label
+    (see ``open_model``) and inputs, or ``error`` says why it could not load."""
+
+    def __init__(self, spec: str, *, text_encoder: Path | None = None):
         self.spec = spec
-        self.name = spec.partition("=")[0]   # until built: then the model's own label (see ``open_model``)
-        self._model = None
+        self.text_encoder = text_encoder   # --text-encoder: the RoBERTa folder, for the ports that take one
+        self.name = spec.partition("=")[0]
+        self._model: GroundingModel | None = None
         self._error: Exception | None = None
         self._loaded = threading.Event()
         self._lock = threading.Lock()
         self.inputs: frozenset[str] = frozenset()
-        self._peek_inputs()
 
-    def _peek_inputs(self) -> None:
-        # The registry knows each model's inputs only once built, so build it now (weights load here too).
+    def start(self, on_done: Callable[[ModelSlot], None]) -> None:
+        """Build the model on a thread of its own (weights load there), then call ``on_done(self)`` on it."""
+        def load() -> None:
+            self.load()
+            on_done(self)
+
+        threading.Thread(target=load, name=f"affviz-load-{self.name}", daemon=True).start()
+
+    def load(self) -> None:
+        """Build the model here and now (the registry knows a model's inputs only once it is built)."""
         from affviz.models.registry import open_model
 
         try:
-            self._model = open_model(self.spec)
+            self._model = open_model(self.spec, text_encoder=self.text_encoder)
             self.inputs = frozenset(self._model.inputs)
             self.name = self._model.name
         except Exception as exc:  # noqa: BLE001 — shown in the page, the server keeps serving
             self._error = exc
-        self._loaded.set()
+        finally:
+            self._loaded.set()
+
+    @property
+    def loaded(self) -> bool:
+        """Whether loading has ended (with the model, or with ``error``)."""
+        return self._loaded.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait until loading has ended; False if ``timeout`` passed first."""
+        return self._loaded.wait(timeout)
 
     @property
     def error(self) -> Exception | None:
@@ -66,7 +88,7 @@ class ModelSlot:
                 out = self._model.predict(points, **query)
             except AffvizError:
                 raise
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 raise AffvizError(f"model {self.name!r} failed: {type(exc).__name__}: {exc}") from exc
         from affviz.evaluation import checked_scores
 
@@ -157,31 +179,54 @@ class PageModels:
 
 class App:
     def __init__(self, dataset: Dataset, models: list[str], *, read_only: bool = False,
-                 page_models: PageModels | None = None):
+                 page_models: PageModels | None = None, text_encoder: Path | None = None):
         self.dataset = dataset
+        self.text_encoder = text_encoder
         self.read_only = read_only
         self.page_models = page_models or PageModels()
         self.server: viser.ViserServer | None = None   # set by start_server (for who-is-connected look-ups)
         self.token: str | None = None
-        self.up = UP.get(dataset.format, "+z")
-        if dataset.format == "affviz" and len(dataset):
-            up = str(dataset[0].meta.get("up", "+z")).strip().lower()
-            self.up = up if up[:1] in "+-" else f"+{up}"  # the manifest may say "z"
-            if self.up not in ("+x", "-x", "+y", "-y", "+z", "-z"):
-                self.up = "+z"
-        self.models: dict[str, ModelSlot] = {}
-        for spec in models:
-            slot = ModelSlot(spec)
-            if slot.error is not None:
-                print(f"affviz: warning: model {slot.name!r} is not available: {slot.error}", file=sys.stderr)
-            self._keep(slot)
+        self.up = dataset.up   # the format says (the native manifest's "up"; the official datasets are y-up)
+        self.models: dict[str, ModelSlot] = {}   # loaded (or failed to load), by their unique label
+        self._loading: list[ModelSlot] = []      # the command line's models still loading (the page opens meanwhile)
+        self._models_lock = threading.Lock()
         self.affordances = self._affordances_with_tasks()
         self.tables = DatasetTables(self)
         self._task_index: dict[str, set[str]] | None = None
         self._tasks_by_pair: dict[tuple[str, str], list[Task]] | None = None
         self._adding: set[str] = set()
-        self.tabs: dict[int, "Tab"] = {}  # the open tabs (start_server fills it): a save refreshes the others
+        self.tabs: dict[int, Tab] = {}  # the open tabs (start_server fills it): a save refreshes the others
         self._page_reports: dict[str, Callable[[str], None]] = {}   # tab secret -> what reads its page's address
+        self._from_command_line = [ModelSlot(spec, text_encoder=text_encoder) for spec in models]
+        self._loading.extend(self._from_command_line)
+        for slot in self._from_command_line:
+            slot.start(self._model_loaded)
+
+    def loading_models(self) -> list[ModelSlot]:
+        """The command line's models still loading, in their order."""
+        with self._models_lock:
+            return list(self._loading)
+
+    def wait_for_models(self, timeout: float | None = None) -> bool:
+        """Wait until every command-line model has loaded (or failed); False if ``timeout`` passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for slot in self.loading_models():
+            if not slot.wait(None if deadline is None else max(0.0, deadline - time.monotonic())):
+                return False
+        return True
+
+    def _model_loaded(self, slot: ModelSlot) -> None:
+        """Runs on the model's loading thread: keep it (a failed one too: its panes say why) and tell every tab."""
+        if slot.error is not None:
+            print(f"affviz: warning: model {slot.name!r} is not available: {slot.error}", file=sys.stderr)
+        with self._models_lock:
+            self._keep(slot)
+            self._loading.remove(slot)
+        self._tell_tabs_models_changed()
+
+    def _tell_tabs_models_changed(self) -> None:
+        for tab in list(self.tabs.values()):
+            tab.models_changed()
 
     def expect_page_report(self, on_report: Callable[[str], None]) -> str:
         """A secret for one tab's page to report its address with (see :mod:`affviz.app.urlstate`); ``on_report``
@@ -200,12 +245,13 @@ class App:
 
     def _keep(self, slot: ModelSlot) -> None:
         """Add a model under its label, made unique (a second "pointrefer" becomes "pointrefer#2")."""
-        name, k = slot.name, 1
-        while name in self.models:
-            k += 1
-            name = f"{slot.name}#{k}"
-        slot.name = name
-        self.models[name] = slot
+        from affviz.models.registry import unique_label
+
+        slot.name = unique_label(slot.name, self.models)
+        self.models[slot.name] = slot
+        # Panes follow the command line's order, whichever model finished loading first; added ones come after.
+        rank = {id(s): i for i, s in enumerate(self._from_command_line)}
+        self.models = dict(sorted(self.models.items(), key=lambda kv: rank.get(id(kv[1]), len(rank))))
 
     def _affordances_with_tasks(self) -> list[str]:
         present = {t.affordance for t in self.dataset.tasks()}
@@ -223,6 +269,34 @@ class App:
         """A save changed which samples are labelled for what: the task index is rebuilt when next asked."""
         self._task_index = None
         self._tasks_by_pair = None
+
+    def broadcast_saved(self, sample_id: str, affordance: str | None, what: str, *, source: object = None) -> None:
+        """Any thread: a channel of ``sample_id`` was written — by the tab ``source``, by another process, or (with
+        ``affordance`` None) by a program that rewrote the sample's files. The task index is rebuilt, and every tab
+        but ``source`` is told (its editor queues the redraw on its own executor); ``what`` says how, for a
+        message."""
+        self.labels_changed()
+        for tab in list(self.tabs.values()):
+            editor = getattr(tab, "editor", None)
+            if tab is source or editor is None:
+                continue
+            try:
+                editor.on_saved_elsewhere(sample_id, affordance, what)
+            except Exception as exc:  # noqa: BLE001 — one broken tab must not stop the others
+                print(f"affviz: could not tell a tab of a save: {exc}", file=sys.stderr)
+
+    def affordance_added(self, name: str) -> bool:
+        """An affordance was added to the dataset (by a tab's editor): it joins the vocabulary and every tab's
+        Affordance list follows. False when it was known already."""
+        known = name in self.affordances
+        if not known:
+            self.affordances.append(name)
+        for tab in list(self.tabs.values()):
+            if tab.executor.on_thread:   # the tab that added it: at once, before its editor says so
+                tab.refresh_affordances()
+            elif not tab.executor.stopping:   # every other tab on its own thread (its failure is its message)
+                tab.executor.submit(tab.refresh_affordances)
+        return not known
 
     def labelled_for(self, affordance: str) -> bool:
         """Whether any sample is labelled for ``affordance`` (so "Only samples labelled for it" lists some)."""
@@ -261,25 +335,25 @@ class App:
         if not spec:
             raise AffvizError("give a model name, NAME=CHECKPOINT, module:factory or a prediction folder")
         spec = self.page_models.resolve(spec)
-        if spec in self._adding or any(s.spec == spec for s in self.models.values()):
+        if spec in self._adding or any(s.spec == spec for s in [*self.models.values(), *self.loading_models()]):
             raise AffvizError("that model is already loaded or loading")
         self._adding.add(spec)
 
-        def load() -> None:
+        def loaded(slot: ModelSlot) -> None:
+            """Runs on the model's loading thread."""
             try:
-                slot = ModelSlot(spec)
                 if slot.error is not None:
                     print(f"affviz: a tab could not add model {spec!r}: {slot.error}", file=sys.stderr)
                     on_done(None, AffvizError(self.public(slot.error)))
                     return
-                self._keep(slot)
-                for tab in list(self.tabs.values()):
-                    tab.model_added(slot.name)
+                with self._models_lock:
+                    self._keep(slot)
+                self._tell_tabs_models_changed()
                 on_done(slot, None)
             finally:
                 self._adding.discard(spec)
 
-        threading.Thread(target=load, name="affviz-add-model", daemon=True).start()
+        ModelSlot(spec, text_encoder=self.text_encoder).start(loaded)
 
     def follow_journal(self, *, every: float = 1.0) -> None:
         """Show saves made by other processes sharing the dataset (another ``affviz serve``, a script) and changes
@@ -292,34 +366,25 @@ class App:
             while True:
                 time.sleep(every)
                 try:
-                    shown = {s.sample.id for s in list(self.tabs.values())
-                             if getattr(s, "sample", None) is not None}
+                    samples = [getattr(s, "sample", None) for s in list(self.tabs.values())]
+                    shown = {sample.id for sample in samples if sample is not None}
                     rewritten = self.dataset.refresh(sorted(shown)) if shown else []
                     now = self.dataset.journal_version()
                     if now == seen:
                         # Files changed where no journal records it (nothing was ever edited here): redraw.
-                        for tab in list(self.tabs.values()):
-                            if getattr(tab, "sample", None) is not None and tab.sample.id in rewritten:
-                                self.labels_changed()
-                                tab.editor.on_saved_elsewhere(tab.sample.id, tab.aff.value,
-                                                                  "the files were changed on disk by another "
-                                                                  "program")
+                        for sid in rewritten:
+                            self.broadcast_saved(sid, None, "the files were changed on disk by another program")
                         continue
                     edits = self.dataset.edits_since(seen, others_only=True)
                     seen = now
                     changed = {(e.sample_id, e.affordance): e for e in edits}
-                    if changed:
-                        self.labels_changed()
                     for (sid, aff), e in changed.items():
                         n = self.dataset.channel_version(sid, aff)
                         what = (f"the files were changed on disk by another program: version {n} (journal version "
                                 f"{e.id})" if e.tool == OUTSIDE else
                                 f"{e.author or 'someone'} saved version {n} (journal version {e.id}) from another "
                                 "process")
-                        for tab in list(self.tabs.values()):
-                            editor = getattr(tab, "editor", None)
-                            if editor is not None:
-                                editor.on_saved_elsewhere(sid, aff, what)
+                        self.broadcast_saved(sid, aff, what)
                 except Exception as exc:  # noqa: BLE001 — the server keeps serving
                     print(f"affviz: warning: cannot follow the edit journal: {exc}", file=sys.stderr)
 
@@ -368,7 +433,9 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
 
     @server.on_client_connect
     def _(client: viser.ClientHandle) -> None:
-        tabs[client.client_id] = Tab(app, client)
+        """Runs on viser's callback threads: a new browser tab."""
+        tab = tabs[client.client_id] = Tab(app, client)
+        tab.models_changed()   # a model that finished loading while the tab was built, before it was listed
 
     @server.on_client_disconnect
     def _(client: viser.ClientHandle) -> None:
@@ -383,7 +450,7 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
 
 def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_only: bool = False,
           models: list[str] | None = None, token: str | None = None, allow_add_model=(),
-          allow_model_code: bool = False) -> int:
+          allow_model_code: bool = False, text_encoder: Path | None = None) -> int:
     """``affviz serve``. ``token``: the access token (default ``$AFFVIZ_TOKEN``; made up when bound beyond
     loopback); ``allow_add_model``: folders the page may load checkpoints and prediction folders from;
     ``allow_model_code``: the page may load ``module:factory`` specs."""
@@ -398,8 +465,8 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
         raise AffvizError("the bundled demo dataset is missing", file=DEMO_DATASET,
                           fix="run `affviz build-demo` or give a dataset folder: affviz serve PATH")
     ds = open_dataset(path or DEMO_DATASET)
-    app = App(ds, list(models) if models else [m for m in DEFAULT_MODELS], read_only=read_only,
-              page_models=PageModels(allow_add_model, code=allow_model_code))
+    app = App(ds, list(models) if models else list(DEFAULT_MODELS), read_only=read_only,
+              page_models=PageModels(allow_add_model, code=allow_model_code), text_encoder=text_encoder)
     server, _ = start_server(app, host=host, port=port, token=token)
     port = server.get_port()
     wildcard = host in ("0.0.0.0", "::", "")

@@ -13,12 +13,13 @@ from PIL import Image, ImageDraw
 
 from affviz.app.text import md_escape
 from affviz.core.errors import AffvizError
-from affviz.core.metrics import aggregate, sample_metrics
+from affviz.core.metrics import METRICS, aggregate, format_metric, sample_metrics
 from affviz.evaluation import query_of
 
 if TYPE_CHECKING:
     from affviz.app.server import App
     from affviz.app.tab import Tab
+    from affviz.core.sample import Task
 
 ALL = "(all)"
 METRIC_NAMES = {"auc": "AUC", "aiou": "aIoU", "sim": "SIM", "mae": "MAE"}
@@ -65,17 +66,43 @@ class Group:
 
 
 def _pct(v: float) -> str:
-    return "–" if v is None or not np.isfinite(v) else f"{100 * v:.1f}"
+    return format_metric("auc", v, short=True)   # AUC and aIoU alike: x 100, one decimal
 
 
-def _fmt(v: float, scale: float, digits: int) -> str:
-    return "–" if not np.isfinite(v) else f"{v * scale:.{digits}f}"
+class Scoring:
+    """Scoring some models on a split, a slice at a time (:meth:`step`), so that the tab running it (on its
+    executor) answers its other jobs in between; ``done``, ``total`` and ``eta_s`` are its progress."""
+
+    def __init__(self, tables: DatasetTables, models: list[str], split: str, todo: list[tuple[str, Task]]):
+        self.models, self.split = models, split
+        self._tables, self._todo = tables, todo
+        self.done, self.total = 0, len(todo)
+        self._t0 = time.perf_counter()
+
+    @property
+    def finished(self) -> bool:
+        return self.done >= self.total
+
+    @property
+    def eta_s(self) -> float:
+        return (time.perf_counter() - self._t0) / max(self.done, 1) * (self.total - self.done)
+
+    def step(self, budget_s: float = 0.25) -> None:
+        """Score tasks until ``budget_s`` seconds have passed (at least one) or none is left."""
+        until = time.perf_counter() + budget_s
+        while not self.finished:
+            name, task = self._todo[self.done]
+            self._tables._score_once(name, task)
+            self.done += 1
+            if time.perf_counter() >= until:
+                return
 
 
 class DatasetTables:
-    """Metric rows per model and dataset task (shared by every tab), computed once per task."""
+    """Metric rows per model and dataset task (shared by every tab), computed once per task. It returns data
+    (rows, scores, groups, histogram images); the tabs draw them (:class:`MetricsPanel`)."""
 
-    def __init__(self, app: "App"):
+    def __init__(self, app: App):
         self.app = app
         self._rows: dict[str, dict[str, dict]] = {}        # model -> task id -> row
         self._model_locks: dict[str, threading.Lock] = {}
@@ -135,7 +162,7 @@ class DatasetTables:
         label = METRIC_NAMES[metric]
         if v is None:
             return f"{model} {label}: not evaluated (compute the metrics on this sample's split)"
-        shown = _pct(v) if metric in ("auc", "aiou") else ("–" if not np.isfinite(v) else f"{v:.3f}")
+        shown = format_metric(metric, v, short=True)
         return f"{model} {label} {shown} on {pair[1]}"
 
     # --- groups (what the tables' rows and the histograms' ranges stand for) --------------------------------
@@ -184,40 +211,22 @@ class DatasetTables:
         return index.get(sample_id, len(index))
 
     # --- computing -----------------------------------------------------------------------------------------
-    def start(self, tab: "Tab") -> None:
-        split = tab.metrics.split.value
-        models = tab.active_models()
-        threading.Thread(target=self._compute, args=(tab, models, split), name="affviz-tables",
-                         daemon=True).start()
+    def scoring(self, models: list[str], split: str) -> Scoring:
+        """The work of scoring ``models`` on ``split``'s tasks not scored yet; the caller runs its steps."""
+        tasks = self.app.dataset.tasks(None if split == ALL else split)
+        todo = [(m, t) for m in models for t in tasks if t.id not in self._rows.get(m, {})]
+        return Scoring(self, list(models), split, todo)
 
-    def _compute(self, tab: "Tab", models: list[str], split: str) -> None:
-        ds = self.app.dataset
-        tasks = ds.tasks(None if split == ALL else split)
-        panel = tab.metrics
-        todo = {m: [t for t in tasks if t.id not in self._rows.get(m, {})] for m in models}
-        total = sum(len(v) for v in todo.values())
-        done, t0, shown_at = 0, time.perf_counter(), 0.0
-        panel.progress_started(total)
-        try:
-            for name in models:
-                with self._lock:
-                    lock = self._model_locks.setdefault(name, threading.Lock())
-                with lock:   # a second tab asking for the same model waits, then finds the rows made
-                    rows = self._rows.setdefault(name, {})
-                    slot = self.app.models[name]
-                    for task in todo[name]:
-                        done += 1
-                        if task.id not in rows:
-                            row = self._score(slot, task)
-                            if row is not None:
-                                rows[task.id] = row
-                        now = time.perf_counter()
-                        if now - shown_at > 0.25 or done == total:
-                            shown_at = now
-                            panel.progress(done, total, (now - t0) / done * (total - done))
-        finally:
-            panel.progress_done()
-        panel.show(models, split)
+    def _score_once(self, name: str, task) -> None:
+        """Score one task for one model unless done already (two tabs may be scoring the same model)."""
+        with self._lock:
+            lock = self._model_locks.setdefault(name, threading.Lock())
+        with lock:
+            rows = self._rows.setdefault(name, {})
+            if task.id not in rows:
+                row = self._score(self.app.models[name], task)
+                if row is not None:
+                    rows[task.id] = row
 
     def _score(self, slot, task) -> dict | None:
         ds = self.app.dataset
@@ -238,7 +247,7 @@ class MetricsPanel:
     progress with a count and an ETA, the tables, a histogram per model, and the controls that turn a table row or a
     histogram range into the tab's sample list (viser's markdown cannot be clicked)."""
 
-    def __init__(self, tab: "Tab", gui):
+    def __init__(self, tab: Tab, gui):
         self.s = tab
         splits = tuple(tab.ds.splits)
         default = "test" if "test" in splits else (splits[0] if len(splits) == 1 else ALL)
@@ -255,10 +264,36 @@ class MetricsPanel:
         self._groups: dict[str, Group] = {}
         self._lock = threading.Lock()
         g = tab.guarded
-        self.button.on_click(g(lambda _: tab.app.tables.start(tab)))
+        self.button.on_click(g(lambda _: self.start()))
         self.pick.on_update(g(lambda _: self._picked()))
 
-    # --- progress (called from the computing thread) -------------------------------------------------------
+    def start(self) -> None:
+        """Runs on viser's callback threads (the button): the scoring runs on the tab's executor, a slice per job,
+        so the tab's answers and clicks are not held up behind the whole split."""
+        work = self.s.app.tables.scoring(self.s.active_models(), self.split.value)
+        self.s.executor.submit(self._started, work)
+
+    def _started(self, work: Scoring) -> None:
+        """Runs on the tab's executor."""
+        self.progress_started(work.total)
+        self._step(work)
+
+    def _step(self, work: Scoring) -> None:
+        """Runs on the tab's executor: one slice, its progress, then the next slice behind the jobs queued since."""
+        try:
+            work.step()
+        except BaseException:
+            self.progress_done()
+            raise
+        if not work.finished:
+            self.progress(work.done, work.total, work.eta_s)
+            if not self.s.executor.stopping:   # (the tab was closed: nobody to show it to)
+                self.s.executor.submit(self._step, work)
+            return
+        self.progress_done()
+        self.show(work.models, work.split)
+
+    # --- progress (on the tab's executor) ------------------------------------------------------------------
     def progress_started(self, total: int) -> None:
         self.progress_bar.value = 0.0
         self.progress_bar.visible = total > 0
@@ -281,12 +316,9 @@ class MetricsPanel:
             self.table_md.content = self._tables_md(models, split) or "No model answered any task of this split."
             groups = tables.groups(models, split)
             self._groups = {g.label: g for g in groups}
-            self.s._building = True
-            try:
-                self.pick.options = (NO_PICK, *self._groups)
-                self.pick.value = NO_PICK
-            finally:
-                self.s._building = False
+            # Programmatic: the pick's callback ignores these (see Tab.guarded).
+            self.pick.options = (NO_PICK, *self._groups)
+            self.pick.value = NO_PICK
             self.pick.visible = bool(groups)
             for handle in self._hists:
                 handle.remove()
@@ -327,8 +359,8 @@ class MetricsPanel:
             groups = [("overall", t["overall"])] + [(f"class {k}", v) for k, v in t["object_class"].items()] + \
                      [(f"aff {k}", v) for k, v in t["affordance"].items()]
             for g, v in groups:
-                lines.append(f"| {md_escape(g)} | {_fmt(v['auc'], 100, 1)} | {_fmt(v['aiou'], 100, 1)} | "
-                             f"{_fmt(v['sim'], 1, 3)} | {_fmt(v['mae'], 1, 3)} | {v['n']} |")
+                lines.append(f"| {md_escape(g)} | " + " | ".join(format_metric(k, v[k], short=True) for k in METRICS)
+                             + f" | {v['n']} |")
             lines += ["", *self._matrix_md(rows), ""]
         return "\n".join(lines)
 

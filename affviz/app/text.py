@@ -67,5 +67,10 @@ def scrub_paths(text: object, known: dict[str, str] | None = None) -> str:
     s = str(text)
     for folder, shown in sorted((known or {}).items(), key=lambda kv: -len(kv[0])):
         folder = folder.rstrip(os.sep) or os.sep
-        s = re.sub(re.escape(folder) + r"(?=[/\s'\"`,;:()\]]|$)", lambda _m, shown=shown: shown, s)
+        s = re.sub(re.escape(folder) + r"(?=[/\s'\"`,;:()\]]|$)", _literally(shown), s)
     return _ABS_PATH.sub("…", s)
+
+
+def _literally(text: str):
+    """A ``re.sub`` replacement that inserts ``text`` as it is (a replacement string would read its backslashes)."""
+    return lambda _match: text

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 from urllib.parse import parse_qs
 
 if TYPE_CHECKING:
+    from affviz.app.executor import TabExecutor
     from affviz.app.server import App
 
 KEYS = ("sample", "aff", "split", "class", "model", "diff", "argmax")
@@ -70,13 +71,14 @@ class PageUrl:
     """One tab's address: restores the view the page reports it was opened with, and keeps the address in step.
 
     The tab shows its default view at once (a client without a page, such as a script, never reports); when the
-    page reports an address with a view, ``restore(view)`` shows that view, on a worker thread. Until the report
+    page reports an address with a view, ``restore(view)`` shows that view, on the tab's executor. Until the report
     has come, every widget update asks for it again, so a page that drew several updates at once still sends it.
     """
 
-    def __init__(self, gui, app: "App", restore: Callable[[dict[str, list[str]]], None]):
+    def __init__(self, gui, app: App, restore: Callable[[dict[str, list[str]]], None], executor: TabExecutor):
         self._app = app
         self._restore = restore
+        self._executor = executor
         self._lock = threading.RLock()   # restoring writes the address
         self._written: list[tuple[str, str]] | None = None
         self._reported = False
@@ -87,11 +89,13 @@ class PageUrl:
         self.widget = gui.add_html(page_html(report=self._report_url), order=1e9)
 
     def _on_report(self, query: str) -> None:
-        # On viser's event loop: restoring reads files and draws, so it goes to a thread.
+        """Runs on viser's event loop: restoring reads files and draws, so it goes to the tab's executor."""
         self._reported = True
-        threading.Thread(target=self._apply, args=(query,), name="affviz-restore-view", daemon=True).start()
+        if not self._executor.stopping:
+            self._executor.submit(self._apply, query)
 
     def _apply(self, query: str) -> None:
+        """Runs on the tab's executor."""
         with self._lock:
             self._written = None
             self._restore(read_view(query))

@@ -1,4 +1,4 @@
-"""Canonical affordance names and the per-format spellings that map to them (FORMATS.md §5)."""
+"""Canonical affordance names and the per-format spellings that map to them (docs/formats.md §5)."""
 from __future__ import annotations
 
 # LASO's 18 in its index order, then the extra PIADv2 ones.

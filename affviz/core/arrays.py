@@ -9,17 +9,18 @@ Also the cheap "are these soft labels in [0, 1]?" check the readers run on every
 """
 from __future__ import annotations
 
+import io
 import os
 import zipfile
 from collections.abc import Callable
-from typing import BinaryIO
+from typing import IO, cast
 
 import numpy as np
 
 from affviz.core.errors import FormatError
 
 __all__ = ["MAX_ARRAY_BYTES", "NpyHeader", "read_npy_header", "read_npy", "read_npz_member", "outside_unit",
-           "unit_range_problem"]
+           "unit_range_problem", "label_problem", "label_fault"]
 
 #: The largest array read from one ``.npy`` file or ``.npz`` member: 1 GiB is ~45 million xyz points in float64.
 MAX_ARRAY_BYTES = 1 << 30
@@ -55,7 +56,7 @@ def _gb(n: int) -> str:
     return f"{n / 1e9:.2f} GB" if n >= 1e8 else f"{n / 1e6:.1f} MB"
 
 
-def read_npy_header(f: BinaryIO, *, name: str | os.PathLike) -> NpyHeader:
+def read_npy_header(f: IO[bytes] | io.BufferedIOBase, *, name: str | os.PathLike) -> NpyHeader:
     """The header of the ``.npy`` stream ``f`` (positioned at its start); FormatError naming ``name`` if it is not
     a ``.npy`` header. Leaves ``f`` at the first data byte."""
     fmt = np.lib.format
@@ -67,7 +68,7 @@ def read_npy_header(f: BinaryIO, *, name: str | os.PathLike) -> NpyHeader:
             shape, fortran, dtype = fmt.read_array_header_2_0(f)
         else:  # (3, 0): a utf-8 header; only numpy's private reader takes it
             impl = getattr(np.lib, "_format_impl", fmt)   # numpy 2 keeps it there, numpy 1 in np.lib.format
-            shape, fortran, dtype = impl._read_array_header(f, version)  # noqa: SLF001
+            shape, fortran, dtype = impl._read_array_header(f, version)
     except (ValueError, EOFError, OSError, SyntaxError, TypeError, AttributeError) as exc:
         raise FormatError(f"not a readable .npy array ({exc})", file=name,
                           fix="restore the file (it is truncated, or not written by numpy.save)") from None
@@ -94,7 +95,7 @@ def _check(h: NpyHeader, *, name, available: int | None, expect: Expect | None, 
                           f"{max(available, 0)}", file=name, fix="restore the file")
 
 
-def _data(f: BinaryIO, h: NpyHeader, *, name) -> np.ndarray:
+def _data(f: io.BufferedIOBase, h: NpyHeader, *, name) -> np.ndarray:
     buf = bytearray(h.nbytes)
     view, got = memoryview(buf), 0
     while got < h.nbytes:
@@ -126,19 +127,22 @@ def read_npy(path: str | os.PathLike, *, name: str | os.PathLike | None = None, 
         raise FormatError(f"cannot read the file ({exc.strerror or exc})", file=label) from None
 
 
-def read_npz_member(z: "zipfile.ZipFile | np.lib.npyio.NpzFile", key: str, *, name: str | os.PathLike,
+def read_npz_member(z: zipfile.ZipFile | np.lib.npyio.NpzFile, key: str, *, name: str | os.PathLike,
                     expect: Expect | None = None, max_bytes: int = MAX_ARRAY_BYTES) -> np.ndarray:
     """Array ``key`` of an ``.npz`` archive (a ``ZipFile``, or the ``NpzFile`` ``np.load`` returns), its header
     checked against the member's stated size before it is decompressed. FormatError naming ``name`` and the key."""
     zf = z.zip if isinstance(z, np.lib.npyio.NpzFile) else z
     label = f"{name}[{key!r}]"
+    if zf is None:  # an NpzFile that was closed
+        raise FormatError("is closed: its arrays cannot be read", file=name)
     names = set(zf.namelist())
     member = f"{key}.npy" if f"{key}.npy" in names else key   # np.savez names members "<key>.npy"
     if member not in names:
         raise FormatError(f"has no array {key!r}", file=name)
     info = zf.getinfo(member)
     try:
-        with zf.open(info) as f:
+        with zf.open(info) as stream:
+            f = cast(io.BufferedIOBase, stream)  # a zipfile.ZipExtFile, which is one (typeshed says IO[bytes])
             h = read_npy_header(f, name=label)
             _check(h, name=label, available=info.file_size - h.offset, expect=expect, max_bytes=max_bytes)
             return _data(f, h, name=label)
@@ -169,19 +173,65 @@ def outside_unit(a: np.ndarray) -> bool:
     return int(np.maximum.reduce(view, axis=None)) > bits[1]
 
 
-def unit_range_problem(a: np.ndarray) -> str | None:
-    """Why ``a`` is not soft labels (NaN / inf, or values outside [0, 1]), or None. Exact; numbers only."""
+def unit_range_problem(a: np.ndarray, *, at: np.ndarray | None = None) -> str | None:
+    """Why ``a`` is not soft labels (NaN / inf, or values outside [0, 1]), or None. Exact; numbers only.
+
+    The message names the first bad value's position, or ``at[position]`` when ``at`` maps positions to point
+    indices (an edit that changes only some points)."""
     if a.size == 0:
         return None
     v = a.astype(np.float64, copy=False) if a.dtype.kind != "f" else a
     finite = np.isfinite(v)
     if not finite.all():
         bad = ~finite
-        return f"{int(bad.sum())} values are NaN or infinite (first at {int(np.argmax(bad.reshape(-1)))})"
+        return (f"{int(bad.sum())} values are NaN or infinite (first at point "
+                f"{_point(int(np.argmax(bad.reshape(-1))), at)}: {float(v.reshape(-1)[np.argmax(bad.reshape(-1))])!r})")
     lo, hi = float(v.min()), float(v.max())
     if lo < 0 or hi > 1:
-        out = (v < 0) | (v > 1)
-        return (f"{int(out.sum())} of {v.size} values lie outside [0, 1] (range [{lo:g}, {hi:g}], first at "
-                f"{int(np.argmax(out.reshape(-1)))})")
+        out = ((v < 0) | (v > 1)).reshape(-1)
+        j = int(np.argmax(out))
+        return (f"{int(out.sum())} of {v.size} values lie outside [0, 1]: they span [{lo:g}, {hi:g}], expected "
+                f"[0, 1] (first at point {_point(j, at)}: {float(v.reshape(-1)[j])!r})")
     return None
 
+
+def _point(j: int, at: np.ndarray | None) -> int:
+    return int(at[j]) if at is not None else j
+
+
+def label_fault(values: object, n: int) -> tuple[str, str] | None:
+    """The rule behind :func:`label_problem`, as ``(kind, detail)``: kind "type", "shape", "length" or "range" —
+    for callers whose message leads with the kind (a model's scores, ``affviz.models.base.check_scores``)."""
+    if isinstance(values, np.ndarray):
+        a = values
+    else:
+        try:
+            a = np.asarray(values)
+        except (TypeError, ValueError) as exc:   # ragged lists, objects numpy cannot hold
+            return "type", str(exc)
+    if a.dtype.kind not in "fiub":
+        return "type", f"dtype {a.dtype}"
+    if a.ndim not in (1, 2) or (a.ndim == 2 and 1 not in a.shape):
+        return "shape", f"shape {a.shape}, expected ({n},)"
+    if a.size != n:
+        return "length", f"{a.size} values, expected {n}"
+    if outside_unit(a) and (why := unit_range_problem(a)):
+        return "range", why
+    return None
+
+
+_LABEL_PHRASE = {"type": "is not numbers ({})", "shape": "has {}: one value per point",
+                 "length": "has {} (one per point)", "range": "is not soft labels: {}"}
+
+
+def label_problem(values: object, n: int) -> str | None:
+    """Why ``values`` cannot be one label channel of an object of ``n`` points, or None: the one rule every reader
+    (native, LASO, 3D AffordanceNet), every writer (``Dataset.save_labels``) and the check of a model's scores
+    apply.
+
+    A channel is ``n`` real numbers (bool and integers count) of shape (n,), (n, 1) or (1, n), all finite and in
+    [0, 1]. The answer completes a sentence about the channel: ``f"label 'grasp' {why}"``. A float array in range
+    costs one reduction (:func:`outside_unit`).
+    """
+    fault = label_fault(values, n)
+    return None if fault is None else _LABEL_PHRASE[fault[0]].format(fault[1])

@@ -1,24 +1,31 @@
-"""Colour maps for per-point scores → uint8 RGB. One value range for every pane; NaN shows as the lowest colour."""
+"""Colour maps for per-point scores → uint8 RGB. One value range for every pane; NaN shows as the lowest colour.
+
+``viridis`` and ``inferno`` are matplotlib's own 256-entry tables (``_colormap_tables.py``, written once by
+``scripts/make_colormap_tables.py``) looked up as matplotlib does, so a pane matches a matplotlib figure of the same
+scores; ``grey-red`` (the field's figures) and the diverging map are linear ramps between a few colours.
+"""
 from __future__ import annotations
 
 import numpy as np
 
+from affviz.core._colormap_tables import TABLES
+
 # Control points (position in [0, 1], RGB 0..255), interpolated linearly.
-_MAPS: dict[str, np.ndarray] = {
+_RAMPS: dict[str, np.ndarray] = {
     # The reference colouring of IAG-Net / LASO figures: grey (190, 190, 190) at 0 → red (255, 0, 0) at 1.
     "grey-red": np.array([[0.0, 190, 190, 190], [1.0, 255, 0, 0]]),
-    # Perceptually ordered maps (sampled from matplotlib's viridis and inferno at 9 points).
-    "viridis": np.array([[0.0, 68, 1, 84], [0.125, 71, 44, 122], [0.25, 59, 81, 139], [0.375, 44, 113, 142],
-                         [0.5, 33, 144, 141], [0.625, 39, 173, 129], [0.75, 92, 200, 99], [0.875, 170, 220, 50],
-                         [1.0, 253, 231, 37]]),
-    "inferno": np.array([[0.0, 0, 0, 4], [0.125, 31, 12, 72], [0.25, 85, 15, 109], [0.375, 136, 34, 106],
-                         [0.5, 186, 54, 85], [0.625, 227, 89, 51], [0.75, 249, 140, 10], [0.875, 249, 201, 50],
-                         [1.0, 252, 255, 164]]),
 }
-# Diverging map for differences (prediction − GT): blue below 0, near-white at 0, red above.
+# 256-entry lookup tables (N, 3) uint8, perceptually ordered.
+_LUTS: dict[str, np.ndarray] = {
+    name: np.frombuffer(bytes.fromhex(hexes.replace(" ", "")), dtype=np.uint8).reshape(-1, 3)
+    for name, hexes in TABLES.items()
+}
+# Diverging map for differences (prediction − GT): blue below 0, near-white at 0, red above (ColorBrewer RdBu's
+# 7-class outer colours around a light grey; no matplotlib map, so no table).
 _DIVERGING = np.array([[0.0, 33, 102, 172], [0.25, 103, 169, 207], [0.5, 240, 240, 240], [0.75, 239, 138, 98],
                        [1.0, 178, 24, 43]])
-# One colour per affordance for argmax views (tab20-like, distinguishable on grey).
+# One colour per affordance for argmax views, distinguishable on grey: matplotlib's tab10, then tab20's light and
+# tab20b's colours.
 CATEGORICAL = np.array([
     [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75], [227, 119, 194],
     [188, 189, 34], [23, 190, 207], [174, 199, 232], [255, 187, 120], [152, 223, 138], [255, 152, 150],
@@ -26,7 +33,7 @@ CATEGORICAL = np.array([
     [99, 121, 57], [140, 109, 49], [132, 60, 57], [123, 65, 115], [82, 84, 163]], dtype=np.uint8)
 BACKGROUND = np.array([190, 190, 190], dtype=np.uint8)  # points with no affordance in argmax views
 
-COLORMAPS = tuple(_MAPS)
+COLORMAPS = (*_RAMPS, *_LUTS)
 
 
 def _interp(table: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -35,12 +42,24 @@ def _interp(table: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.rint(rgb).astype(np.uint8)
 
 
+def _lookup(lut: np.ndarray, t: np.ndarray) -> np.ndarray:
+    # matplotlib's rule for floats: entry floor(t * N), with t == 1 in the last entry.
+    t = np.clip(np.nan_to_num(t, nan=0.0), 0.0, 1.0)
+    return lut[np.minimum((t * len(lut)).astype(np.int64), len(lut) - 1)]
+
+
+def _map(name: str, t: np.ndarray) -> np.ndarray:
+    if name in _LUTS:
+        return _lookup(_LUTS[name], t)
+    if name in _RAMPS:
+        return _interp(_RAMPS[name], t)
+    raise ValueError(f"unknown colour map {name!r}; choose one of {', '.join(COLORMAPS)}")
+
+
 def colorize(values: np.ndarray, name: str = "grey-red", *, vmin: float = 0.0, vmax: float = 1.0) -> np.ndarray:
     """(N,) scores → (N, 3) uint8 through colour map ``name`` over [vmin, vmax] (clipped outside)."""
-    if name not in _MAPS:
-        raise ValueError(f"unknown colour map {name!r}; choose one of {', '.join(_MAPS)}")
     v = np.asarray(values, dtype=np.float64)
-    return _interp(_MAPS[name], (v - vmin) / max(vmax - vmin, 1e-12))
+    return _map(name, (v - vmin) / max(vmax - vmin, 1e-12))
 
 
 def grey_red(values: np.ndarray) -> np.ndarray:
@@ -72,5 +91,5 @@ def argmax_colors(channels: np.ndarray, *, floor: float = 0.5) -> tuple[np.ndarr
 def colorbar(name: str, *, width: int = 256, height: int = 16, diverging_map: bool = False) -> np.ndarray:
     """An (height, width, 3) uint8 image of a colour map from its low end (left) to its high end (right)."""
     t = np.linspace(0, 1, width)
-    row = _interp(_DIVERGING, t) if diverging_map else _interp(_MAPS[name], t)
+    row = _interp(_DIVERGING, t) if diverging_map else _map(name, t)
     return np.repeat(row[None], height, axis=0)

@@ -35,6 +35,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import breadth_first_order
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from affviz.core.arrays import outside_unit, unit_range_problem
 from affviz.core.errors import LabelError
 
 __all__ = [
@@ -99,10 +100,10 @@ class PointIndex:
     def __repr__(self) -> str:
         return f"PointIndex(n={self.n}, k={self.k}, size={self.size:.4g})"
 
-    def prepare(self) -> "PointIndex":
+    def prepare(self) -> PointIndex:
         """Build the kNN graph now (~0.25 s at 100k points) instead of inside the first smooth dab, grow or fill:
         call it when the user enters Editing mode, e.g. off the event loop. Returns self."""
-        self.graph
+        _ = self.graph  # the property builds the graph on first read
         return self
 
     def _build_knn(self) -> None:
@@ -129,6 +130,7 @@ class PointIndex:
         """(N, k) intp: each point's k nearest other points, nearest first (built on first use)."""
         if self._neighbors is None:
             self._build_knn()
+        assert self._neighbors is not None  # set by _build_knn
         return self._neighbors
 
     @property
@@ -136,6 +138,7 @@ class PointIndex:
         """(N, k) float64: distances to :attr:`neighbors`."""
         if self._distances is None:
             self._build_knn()
+        assert self._distances is not None  # set by _build_knn
         return self._distances
 
     @property
@@ -181,7 +184,8 @@ class PointIndex:
         return self._normals[1]
 
     def ball(self, center: int | np.ndarray | Sequence[float], radius: float) -> np.ndarray:
-        """(M,) intp, sorted: the points at distance <= ``radius`` from ``center`` (a point index or a (3,) position)."""
+        """(M,) intp, sorted: the points at distance <= ``radius`` from ``center`` (a point index or a (3,)
+        position)."""
         c = self.position(center)
         if not (np.isfinite(radius) and radius >= 0):
             raise ValueError(f"radius must be a finite number >= 0, got {radius}")
@@ -200,7 +204,7 @@ class PointIndex:
             raise ValueError(f"center must be a point index or a finite (3,) position, got {center!r}")
         return c
 
-    def visible(self, viewpoint: "Camera | np.ndarray | Sequence[float]", *, radius_factor: float = 100.0
+    def visible(self, viewpoint: Camera | np.ndarray | Sequence[float], *, radius_factor: float = 100.0
                 ) -> np.ndarray:
         """:func:`visible_mask` of these points, cached for the last viewpoint (a stroke or a repeated box select
         from an unmoved camera costs nothing). Returns a read-only (N,) bool array."""
@@ -215,7 +219,7 @@ class PointIndex:
         return m
 
 
-def _points_of(points: "np.ndarray | PointIndex") -> np.ndarray:
+def _points_of(points: np.ndarray | PointIndex) -> np.ndarray:
     if isinstance(points, PointIndex):
         return points.points
     p = np.asarray(points, dtype=np.float64)
@@ -275,9 +279,9 @@ def _matrix_to_quat(r: np.ndarray) -> np.ndarray:
     else:
         s = 2 * np.sqrt(1 + m[2, 2] - m[0, 0] - m[1, 1])
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    quat = np.array(q)
+    quat /= np.linalg.norm(quat)
+    return quat if quat[0] >= 0 else -quat
 
 
 @dataclass(frozen=True)
@@ -309,14 +313,14 @@ class Camera:
         object.__setattr__(self, "aspect", float(self.aspect))
 
     @classmethod
-    def from_viser(cls, handle) -> "Camera":
+    def from_viser(cls, handle) -> Camera:
         """From anything with viser ``CameraHandle``'s ``position``, ``wxyz``, ``fov`` and ``aspect``."""
         return cls(position=np.array(handle.position), wxyz=np.array(handle.wxyz), fov=float(handle.fov),
                    aspect=float(handle.aspect))
 
     @classmethod
     def look_at(cls, position: Sequence[float], target: Sequence[float], *, up: Sequence[float] = (0.0, 0.0, 1.0),
-                fov: float = np.deg2rad(75.0), aspect: float = 1.0) -> "Camera":
+                fov: float = np.deg2rad(75.0), aspect: float = 1.0) -> Camera:
         """A camera at ``position`` looking at ``target`` with ``up`` pointing up on screen (viser's orientation
         rule for ``look_at`` / ``up_direction``; ``up`` must not be parallel to the viewing direction)."""
         p = np.asarray(position, dtype=np.float64)
@@ -351,7 +355,8 @@ class Camera:
         d = self.rotation @ d_cam
         return self.position.copy(), d / np.linalg.norm(d)
 
-    def relative_to(self, position: Sequence[float], wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> "Camera":
+    def relative_to(self, position: np.ndarray | Sequence[float],
+                    wxyz: np.ndarray | Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> Camera:
         """This camera expressed in the frame of a scene node at ``position`` / ``wxyz`` (T_world_node), e.g. a pane
         that shows the object offset: project the object's own points with the returned camera."""
         r_node = _quat_to_matrix(np.asarray(wxyz, dtype=np.float64))
@@ -359,8 +364,9 @@ class Camera:
         return Camera(position=p, wxyz=_matrix_to_quat(r_node.T @ self.rotation), fov=self.fov, aspect=self.aspect)
 
 
-def ray_to_frame(origin: Sequence[float], direction: Sequence[float], *, position: Sequence[float],
-                 wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def ray_to_frame(origin: np.ndarray | Sequence[float], direction: np.ndarray | Sequence[float], *,
+                 position: np.ndarray | Sequence[float],
+                 wxyz: np.ndarray | Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """A world ray (origin (3,), direction (3,)) expressed in the frame of a scene node at ``position`` / ``wxyz``
     (T_world_node): use it to pick in an object drawn at an offset (a pane)."""
     r = _quat_to_matrix(np.asarray(wxyz, dtype=np.float64))
@@ -376,7 +382,7 @@ def _viewpoint(viewpoint) -> np.ndarray:
     return c
 
 
-def project(points: "np.ndarray | PointIndex", camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+def project(points: np.ndarray | PointIndex, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Project points (N, 3) with ``camera``: (screen (N, 2) normalised (u, v) with (0, 0) the top-left corner and
     (1, 1) the bottom-right one, like viser's rect select; depth (N,) along the viewing direction, > 0 in front).
     Points at or behind the camera plane get NaN screen coordinates."""
@@ -392,7 +398,7 @@ def project(points: "np.ndarray | PointIndex", camera: Camera) -> tuple[np.ndarr
     return screen, z
 
 
-def box_select(points: "np.ndarray | PointIndex", screen_min: Sequence[float], screen_max: Sequence[float], *,
+def box_select(points: np.ndarray | PointIndex, screen_min: Sequence[float], screen_max: Sequence[float], *,
                camera: Camera, visible_only: bool = False, mask: np.ndarray | None = None,
                radius_factor: float = 100.0) -> np.ndarray:
     """(N,) bool: the points in front of ``camera`` whose projection falls in the screen rectangle (normalised, (0, 0)
@@ -411,14 +417,14 @@ def box_select(points: "np.ndarray | PointIndex", screen_min: Sequence[float], s
     return sel
 
 
-def _visible(points: "np.ndarray | PointIndex", camera: Camera, radius_factor: float) -> np.ndarray:
+def _visible(points: np.ndarray | PointIndex, camera: Camera, radius_factor: float) -> np.ndarray:
     """The selections' visibility test: cached on a PointIndex, else computed for these points."""
     if isinstance(points, PointIndex):
         return points.visible(camera, radius_factor=radius_factor)
     return visible_mask(points, camera.position, radius_factor=radius_factor)
 
 
-def depth_visible(points: "np.ndarray | PointIndex", camera: Camera, *, splat: float,
+def depth_visible(points: np.ndarray | PointIndex, camera: Camera, *, splat: float,
                   tolerance: float | None = None) -> np.ndarray:
     """(N,) bool: the points drawn in front, as the viewer's depth test sees them. Each point is drawn as a disc of
     diameter ``splat`` (the rendered point size, in the points' units; taken at the object's median depth); a point
@@ -459,7 +465,7 @@ def depth_visible(points: "np.ndarray | PointIndex", camera: Camera, *, splat: f
     return out
 
 
-def polygon_select(points: "np.ndarray | PointIndex", polygon: Sequence[Sequence[float]], *, camera: Camera,
+def polygon_select(points: np.ndarray | PointIndex, polygon: np.ndarray | Sequence[Sequence[float]], *, camera: Camera,
                    visible_only: bool = False, mask: np.ndarray | None = None,
                    radius_factor: float = 100.0) -> np.ndarray:
     """(N,) bool: the points in front of ``camera`` whose projection falls inside ``polygon`` — (M, 2) screen
@@ -495,7 +501,7 @@ def _inside_polygon(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return inside
 
 
-def visible_mask(points: "np.ndarray | PointIndex", viewpoint: "Camera | np.ndarray | Sequence[float]", *,
+def visible_mask(points: np.ndarray | PointIndex, viewpoint: Camera | np.ndarray | Sequence[float], *,
                  radius_factor: float = 100.0) -> np.ndarray:
     """(N,) bool: the points not occluded as seen from ``viewpoint`` (a :class:`Camera` or a (3,) position), by
     hidden-point removal (Katz, Tal & Basri 2007): spherically flip the points about the viewpoint with a sphere of
@@ -525,7 +531,7 @@ def visible_mask(points: "np.ndarray | PointIndex", viewpoint: "Camera | np.ndar
     return vis
 
 
-def pick_ray(index: PointIndex, origin: Sequence[float], direction: Sequence[float], *,
+def pick_ray(index: PointIndex, origin: np.ndarray | Sequence[float], direction: np.ndarray | Sequence[float], *,
              tolerance: float | None = None, max_distance: float | None = None,
              mask: np.ndarray | None = None) -> int | None:
     """The point a click ray hits: among the points within ``tolerance`` of the ray (a tube; default 2 × the point
@@ -1067,9 +1073,9 @@ class UndoStack:
 
 
 def _check_range(v: np.ndarray, idx: np.ndarray, *, tool: str | None = None) -> None:
-    bad = ~(np.isfinite(v) & (v >= 0) & (v <= 1))
-    if bad.any():
-        j = int(np.flatnonzero(bad)[0])
+    """The readers' rule (core.arrays.unit_range_problem) on the changed values ``v`` at points ``idx``."""
+    why = unit_range_problem(v, at=idx) if outside_unit(v) else None
+    if why:
         where = f"{tool}: " if tool else ""
-        raise LabelError(f"{where}value {float(v[j])!r} at point {int(idx[j])} is not a number in [0, 1]",
+        raise LabelError(f"{where}the new values are not soft labels: {why}",
                          fix="clip the values to [0, 1] (the editing tools already do)")

@@ -1,7 +1,7 @@
 """The exceptions affviz raises. Every message says what is wrong, where (file and entry) and what to do."""
 from __future__ import annotations
 
-from pathlib import Path
+import os
 
 
 class AffvizError(Exception):
@@ -11,7 +11,8 @@ class AffvizError(Exception):
     ``problem`` (what is wrong) and ``fix`` (what the user can do).
     """
 
-    def __init__(self, problem: str, *, file: str | Path | None = None, entry: object = None, fix: str | None = None):
+    def __init__(self, problem: str, *, file: str | os.PathLike | None = None, entry: object = None,
+                 fix: str | None = None):
         self.problem = problem
         self.file = str(file) if file is not None else None
         self.entry = entry
@@ -64,7 +65,8 @@ class Problem:
 
     __slots__ = ("file", "entry", "message", "fix")
 
-    def __init__(self, message: str, *, file: str | Path | None = None, entry: object = None, fix: str | None = None):
+    def __init__(self, message: str, *, file: str | os.PathLike | None = None, entry: object = None,
+                 fix: str | None = None):
         self.file = str(file) if file is not None else None
         self.entry = entry
         self.message = message

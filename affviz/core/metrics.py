@@ -1,4 +1,4 @@
-"""The field's metrics, exactly as FORMATS.md §6 gives them (numpy only).
+"""The field's metrics, exactly as docs/formats.md §6 gives them (numpy only).
 
 Per sample (prediction p (N,) in [0, 1], soft ground truth g (N,)):
 SIM on the soft GT, MAE on the soft GT, and — on t = g >= 0.5, skipped (NaN) when t has no positive point —
@@ -7,6 +7,7 @@ Figures are fractions; papers print AUC and aIoU x 100.
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 from collections.abc import Iterable, Mapping, Sequence
@@ -18,6 +19,21 @@ AIOU_THRESHOLDS = np.linspace(0, 1, 20)
 METRICS = ("auc", "aiou", "sim", "mae")
 # Averaged with nanmean over samples (skipped samples are NaN); the others with a plain mean.
 NAN_SKIPPED = ("auc", "aiou")
+#: How the field prints a metric: its name, the scale (AUC and aIoU x 100, as the papers) and decimals.
+PRINTED = {"auc": ("AUC", 100, 2), "aiou": ("aIoU", 100, 2), "sim": ("SIM", 1, 3), "mae": ("MAE", 1, 3)}
+
+
+def format_metric(metric: str, value: float | None, *, short: bool = False, missing: str = "–") -> str:
+    """One figure as tables print it: AUC and aIoU x 100 with 2 decimals, SIM and MAE as fractions with 3.
+
+    ``short``: one decimal fewer for the x 100 figures (the viewer's narrow labels); ``missing``: what a None or
+    NaN (a task without a positive point) prints as."""
+    _, scale, digits = PRINTED[metric]
+    if value is None or not math.isfinite(value):
+        return missing
+    if short and scale != 1:
+        digits -= 1
+    return f"{value * scale:.{digits}f}"
 
 
 def _as_pair(pred, gt) -> tuple[np.ndarray, np.ndarray]:

@@ -2,8 +2,8 @@
 
 ``affviz build-demo --source SRC --out static/demo`` (:func:`build_demo`) rebuilds it; see docs/demo.md.
 Modules: ``sh3d`` (catalogues and OBJ reading), ``labels`` (part rules to soft labels), ``specs`` (the
-selection), ``questions`` (LASO-style questions), ``build`` (the builder) and, optional, ``render`` (interaction
-images). Nothing here imports torch or viser.
+selection), ``questions`` (LASO-style questions), ``build`` (the builder) and, optional, ``render`` (a package:
+interaction images, one planner per kind of action). Nothing here imports torch or viser.
 """
 from __future__ import annotations
 

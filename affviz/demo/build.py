@@ -34,7 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from affviz.core.affordances import CANONICAL
+from affviz.core.surface import sample_surface
 from affviz.core.errors import AffvizError, FormatError
+from affviz.formats.ply import ply_bytes
 from affviz.demo import labels as lab
 from affviz.demo.questions import NUM_QUESTIONS, questions
 from affviz.demo.sh3d import (CATALOGUE_HOLDERS, LICENCE_URLS, PACKAGE_URL, CatalogueFiles, CatalogueModel,
@@ -73,13 +75,7 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """A binary little-endian PLY triangle mesh (float32 vertices, int32 indices)."""
-    v = np.ascontiguousarray(vertices, dtype="<f4")
-    f = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    f["n"], f["i"] = 3, faces
-    header = ("ply\nformat binary_little_endian 1.0\ncomment affviz demo mesh, metres, z up\n"
-              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
-    path.write_bytes(header.encode("ascii") + v.tobytes() + f.tobytes())
+    path.write_bytes(ply_bytes(vertices, faces=faces, comment="affviz demo mesh, metres, z up"))
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, max_triangles: int = MAX_TRIANGLES
@@ -157,7 +153,7 @@ def build_object(files: CatalogueFiles, row: CatalogueModel, spec: ModelSpec, *,
     obj = load_model(files, row, spec)
     parts = lab.PartModel(obj.vertices, obj.faces, obj.keys, spec.parts, spec.default,
                           knife_handle=spec.knife_handle)
-    points, face_index = lab.sample_faces(obj.vertices, obj.faces, num_points, seed=_seed(spec.id))
+    points, face_index = sample_surface(obj.vertices, obj.faces, num_points, seed=_seed(spec.id))
     point_parts = parts.parts(points, face_index)
     seeds, nearest = {}, []
     for aff, names in spec.affordances.items():
@@ -173,9 +169,9 @@ def build_object(files: CatalogueFiles, row: CatalogueModel, spec: ModelSpec, *,
     shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     vertices, points = vertices - shift, points - shift
     v_show, f_show = decimate(vertices, obj.faces)
-    names, counts = np.unique(point_parts.astype(str), return_counts=True)
+    part_names, counts = np.unique(point_parts.astype(str), return_counts=True)
     return DemoObject(spec, row, points.astype(np.float32), labels, v_show, f_show, len(obj.faces),
-                      {str(n): round(int(c) / len(points), 4) for n, c in zip(names, counts)}, nearest)
+                      {str(n): round(int(c) / len(points), 4) for n, c in zip(part_names, counts)}, nearest)
 
 
 # --- the dataset --------------------------------------------------------------------------------------------
@@ -272,13 +268,13 @@ def _attribution(objects: list[DemoObject]) -> str:
     lines = [
         "# Attribution",
         "",
-        "The objects of this demo dataset are 3D models of the Sweet Home 3D furniture libraries as packaged by "
-        "Debian (`sweethome3d-furniture`), converted to OBJ by Emmanuel Puybaret (eTeks), "
-        f"<{PACKAGE_URL}>.",
+        ("The objects of this demo dataset are 3D models of the Sweet Home 3D furniture libraries as packaged by "
+         "Debian (`sweethome3d-furniture`), converted to OBJ by Emmanuel Puybaret (eTeks), "
+         f"<{PACKAGE_URL}>."),
         "",
-        "Changes made for affviz: parts of some models extracted, rescaled to the catalogue's real size (metres, "
-        "z up), meshes decimated to at most 8000 triangles, 2048 surface points sampled, affordance labels derived "
-        "from the part names. The labels, questions and images are affviz's own.",
+        ("Changes made for affviz: parts of some models extracted, rescaled to the catalogue's real size (metres, "
+         "z up), meshes decimated to at most 8000 triangles, 2048 surface points sampled, affordance labels derived "
+         "from the part names. The labels, questions and images are affviz's own."),
         "",
     ]
     for licence, title in groups:
@@ -301,7 +297,8 @@ def _attribution(objects: list[DemoObject]) -> str:
 def _sample_meta(o: DemoObject) -> dict:
     r, s = o.row, o.spec
     size = (o.vertices.max(0) - o.vertices.min(0)).astype(float)
-    meta = {"name": r.name, "source": f"{r.catalogue}.sh3f/{r.model}", "licence": r.licence, "author": r.author,
+    meta: dict[str, object] = {
+            "name": r.name, "source": f"{r.catalogue}.sh3f/{r.model}", "licence": r.licence, "author": r.author,
             "title": r.title, "url": r.url, "up": "z", "units": "m", "size_m": [round(float(x), 4) for x in size],
             "triangles": o.triangles_source, "triangles_shown": int(len(o.faces)), "parts": o.part_share,
             "affordance_parts": {a: list(p) for a, p in s.affordances.items() if a in o.labels},

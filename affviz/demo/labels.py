@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from affviz.core.surface import sample_surface
+
 # The variables a PartRule.where expression can use (all per point; "axis" is the vertical axis of the body).
 FEATURES = {
     "x": "0..1 across the part-filtered model's bounding box, left to right",
@@ -57,21 +59,6 @@ def triangle_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(n, axis=1)
     return n / np.maximum(length, 1e-300)[:, None], 0.5 * length
-
-
-def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, *, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` points uniformly (by area) on the surface: (count, 3) float64 points and their triangle (count,)."""
-    _, area = triangle_normals(vertices, faces)
-    cdf = np.cumsum(area)
-    if len(cdf) == 0 or not cdf[-1] > 0:
-        raise ValueError("the mesh has no surface area")
-    rng = np.random.default_rng(seed)
-    face = np.searchsorted(cdf / cdf[-1], rng.random(count), side="right").clip(0, len(faces) - 1)
-    u, w = rng.random(count), rng.random(count)
-    fold = u + w > 1  # fold the far half of the parallelogram back into the triangle
-    u[fold], w[fold] = 1 - u[fold], 1 - w[fold]
-    a, b, c = (vertices[faces[face, i]] for i in range(3))
-    return a + u[:, None] * (b - a) + w[:, None] * (c - a), face
 
 
 # --- bodies of revolution (vessels, bottles, kettles) -------------------------------------------------------
@@ -110,9 +97,9 @@ class _Revolution:
         centre[long_ax] = float(np.median(mids)) if mids else fallback
         d_short = np.abs(p[:, short_ax] - centre[short_ax])
         radius = np.array([d_short[slice_of == i].max() if (slice_of == i).any() else 0.0 for i in range(bins)])
-        for i in np.flatnonzero(radius == 0):  # empty slices: the larger neighbour
-            nb = [radius[j] for j in (i - 1, i + 1) if 0 <= j < bins and radius[j] > 0]
-            radius[i] = max(nb) if nb else radius.max()
+        for empty in np.flatnonzero(radius == 0):  # empty slices: the larger neighbour
+            nb = [radius[j] for j in (empty - 1, empty + 1) if 0 <= j < bins and radius[j] > 0]
+            radius[empty] = max(nb) if nb else radius.max()
         return cls(centre, long_ax, radius, float(radius.max()))
 
     def features(self, p: np.ndarray, h: np.ndarray) -> dict[str, np.ndarray]:
@@ -200,7 +187,7 @@ class PartModel:
         self.normals, self.areas = triangle_normals(self.vertices, self.faces)
         self.lo, self.hi = self.vertices.min(0), self.vertices.max(0)
         self._matches: dict[str, np.ndarray] = {}
-        self.dense_points, self.dense_faces = sample_faces(self.vertices, self.faces, dense, seed=seed)
+        self.dense_points, self.dense_faces = sample_surface(self.vertices, self.faces, dense, seed=seed)
         h = self._unit(self.dense_points)[:, 2]
         self._revolution = _Revolution.fit(self.dense_points, h, axis_band)
         # Vessel rules use normals: make the outer wall face out (some models are wound inside out).
@@ -257,7 +244,7 @@ class PartModel:
                 sel &= self.matches(rule.names)[face_index]
             if rule.where:
                 try:
-                    sel &= np.asarray(eval(rule.where, {"__builtins__": {}}, env), dtype=bool)  # noqa: S307
+                    sel &= np.asarray(eval(rule.where, {"__builtins__": {}}, env), dtype=bool)  # our rules, no builtins
                 except Exception as exc:  # a typo in a rule of the selection
                     raise ValueError(f"part rule {rule.part!r}: cannot evaluate {rule.where!r} ({exc})") from exc
             part[sel] = rule.part

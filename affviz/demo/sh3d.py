@@ -192,7 +192,7 @@ def read_catalogue(files: CatalogueFiles) -> list[CatalogueModel]:
     default_licence = CATALOGUE_LICENCES.get(files.name) or _licence_from_text(props.get("license", ""), "unknown")
     rows = []
     for index in sorted({int(k.split("#")[1]) for k in props if re.fullmatch(r"model#\d+", k)}):
-        def get(key: str, default: str = "") -> str:
+        def get(key: str, default: str = "", index: int = index) -> str:   # this model's key
             return props.get(f"{key}#{index}", default)
 
         try:

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 from pathlib import Path
 
 from affviz.core.errors import UnknownFormatError
@@ -42,7 +43,7 @@ def detect_format(path: str | Path) -> str:
         fix="point at the folder holding anno_*.pkl, Data/ or *_data.pkl, or a folder of meshes/point clouds")
 
 
-def open_dataset(path: str | Path, *, format: str | None = None, **options) -> Dataset:
+def open_dataset(path: str | os.PathLike, *, format: str | None = None, **options) -> Dataset:  # noqa: A002 - API name
     """Open a dataset folder. ``format`` is one of ``FORMATS`` (sniffed when None); ``options`` go to the format
     (e.g. ``setting="unseen"`` for LASO, ``setting="Unseen"`` for PIAD)."""
     root = Path(path)

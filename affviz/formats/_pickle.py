@@ -86,7 +86,7 @@ def _numpy_1_names() -> Iterator[None]:
     from numpy._core import multiarray, numeric  # numpy 2 only: the caller checks
 
     funcs = [(multiarray._reconstruct, "numpy.core.multiarray"), (multiarray.scalar, "numpy.core.multiarray"),
-             (numeric._frombuffer, "numpy.core.numeric")]
+             (numeric._frombuffer, "numpy.core.numeric")]  # type: ignore[attr-defined]  # private: not in the stubs
     with _NUMPY_CORE_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)   # the pickler looks the names up in numpy.core
         old = [fn.__module__ for fn, _ in funcs]
@@ -110,7 +110,7 @@ def load_pickle(path: Path, expected: type, what: str, *, trusted: bool = False)
         try:
             with open(path, "rb") as f:
                 obj = pickle.load(f, encoding="latin1") if trusted else _SafeUnpickler(f, encoding="latin1").load()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure of a foreign file is reported as its problem
             raise FormatError(f"cannot unpickle it ({type(exc).__name__}: {exc})", file=path, fix=fix) from None
     except pickle.UnpicklingError as exc:
         if "not a numpy array or builtin type" in str(exc):
@@ -119,7 +119,7 @@ def load_pickle(path: Path, expected: type, what: str, *, trusted: bool = False)
         raise FormatError(f"cannot unpickle it ({exc})", file=path, fix=fix) from None
     except MemoryError:
         raise FormatError("cannot unpickle it: out of memory (corrupt length field?)", file=path, fix=fix) from None
-    except Exception as exc:  # corrupt bytes surface as EOFError, ValueError, KeyError, IndexError, ...
+    except Exception as exc:  # noqa: BLE001 - corrupt bytes surface as EOFError, ValueError, KeyError, IndexError...
         raise FormatError(f"cannot unpickle it ({type(exc).__name__}: {exc})", file=path, fix=fix) from None
     if not isinstance(obj, expected):
         raise FormatError(f"holds a {type(obj).__name__}, expected a {expected.__name__} of {what}", file=path,

@@ -1,4 +1,4 @@
-"""3D AffordanceNet (Deng et al., CVPR 2021) — FORMATS.md §4.
+"""3D AffordanceNet (Deng et al., CVPR 2021) — docs/formats.md §4.
 
 One folder of pickles, each a list of ``{shape_id, "semantic class", affordance, ...}`` dicts:
 
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from affviz.core.affordances import canonical
-from affviz.core.arrays import outside_unit, unit_range_problem
+from affviz.core.arrays import label_problem
 from affviz.core.errors import AffvizError, FormatError, LabelError, Problem, ReadOnlyError
 from affviz.core.sample import Sample, Task
 from affviz.formats._pickle import PickleStyle, dump_pickle, load_pickle, pickle_style, like_stored, sumsq
@@ -63,7 +63,7 @@ def detect(root: Path) -> bool:
     return any(_files(root).values())
 
 
-def open(root: Path, *, parts: Iterable[str] = PARTS, trusted: bool = False) -> "AffordanceNetBackend":  # noqa: A001
+def open(root: Path, *, parts: Iterable[str] = PARTS, trusted: bool = False) -> AffordanceNetBackend:  # noqa: A001
     """Open a 3D AffordanceNet folder.
 
     ``parts``: which files to load, any of ``"full"``, ``"partial"``, ``"rotate"`` (the partial files are several
@@ -93,6 +93,7 @@ class _Cloud:
 
 class AffordanceNetBackend(Backend):
     format = NAME
+    up = "+y"   # ShapeNet / PartNet objects are y-up
 
     def __init__(self, root: Path, *, parts: tuple[str, ...] = PARTS, trusted: bool = False):
         unknown = [p for p in parts if p not in PARTS]
@@ -188,16 +189,11 @@ class AffordanceNetBackend(Backend):
                     self._unknown.setdefault((path, str(name)), {})[index] = None
         channels: dict[str, str] = {}
         for name, aff in plan:
-            values = label[name]
-            if type(values) is not np.ndarray or values.dtype.kind != "f" or values.size != n or values.ndim > 2:
-                if not self._odd_label(values, name, n, path, entry):
-                    continue
-            else:
-                # One reduction over the bits finds NaN, inf and values outside [0, 1] (see core.arrays).
-                if outside_unit(values) and (why := unit_range_problem(values)):
-                    self.problems.append(Problem(f"label {name!r} is not soft labels: {why}; that channel is left "
-                                                 "out", file=path, entry=entry, fix="store scores in [0, 1]"))
-                    continue
+            why = label_problem(label[name], n)   # a float array in range: one reduction
+            if why:
+                self.problems.append(Problem(f"label {name!r} {why}; that channel is left out", file=path,
+                                             entry=entry, fix=f"store {n} scores in [0, 1], one per point"))
+                continue
             channels[aff] = name
         return _Cloud(pts, label, channels)
 
@@ -217,25 +213,6 @@ class AffordanceNetBackend(Backend):
             self._affs[aff] = None
         return [(name, aff) for aff, name in plan.items()]
 
-    def _odd_label(self, values: Any, name: Any, n: int, path: Path, entry: object) -> bool:
-        """A label that is not a float array of n values: True if still usable (a list, an int array)."""
-        try:
-            arr = np.asarray(values, dtype=np.float64)
-        except (TypeError, ValueError):
-            self.problems.append(Problem(f"label {name!r} is not numbers; that channel is left out", file=path,
-                                         entry=entry))
-            return False
-        if arr.size != n or arr.ndim > 2:
-            self.problems.append(Problem(f"label {name!r} has {arr.size} values, expected {n} (one per point); "
-                                         "that channel is left out", file=path, entry=entry))
-            return False
-        why = unit_range_problem(arr)
-        if why:
-            self.problems.append(Problem(f"label {name!r} is not soft labels: {why}; that channel is left out",
-                                         file=path, entry=entry, fix="store scores in [0, 1]"))
-            return False
-        return True
-
     def _add(self, sid: str, kind: str, split: str, index: int, cloud: _Cloud, extra: Any, cls: str) -> None:
         self._samples[sid] = (kind, split, index, cloud, extra)
         self._class[sid] = cls
@@ -253,7 +230,9 @@ class AffordanceNetBackend(Backend):
         self.splits.append(split)
         for i, (e, key) in enumerate(zip(data, self._keys(data))):
             head = self._header(e, path, i, "full_shape")
-            cloud = head and self._cloud(head[2], path, i, i)
+            if head is None:
+                continue
+            cloud = self._cloud(head[2], path, i, i)
             if cloud:
                 sid = f"{split}/{key}"
                 self._add(sid, "full", split, i, cloud, None, head[1])
@@ -413,7 +392,7 @@ class AffordanceNetBackend(Backend):
             try:
                 for label, name, values in edits:
                     label[name] = like_stored(values, label[name])
-                store.replace(path, lambda f: dump_pickle(data, f, self._style[split]))
+                store.replace(path, lambda f, data=data, style=self._style[split]: dump_pickle(data, f, style))  # type: ignore[misc]  # mypy#15459
             except BaseException:
                 for label, name, value in reversed(old):  # the file is unchanged: so is the in-memory copy
                     label[name] = value

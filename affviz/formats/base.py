@@ -16,11 +16,19 @@ from affviz.store import Store
 Changes = dict[str, dict[str, np.ndarray]]  # sample_id -> canonical affordance -> float32 (N,)
 
 
+def up_axis(value: object, default: str = "+z") -> str:
+    """An up axis as a dataset may write it ("z", "+Y", " -x") → "+z" / "+y" / "-x"; ``default`` when unreadable."""
+    up = str(value).strip().lower() if value is not None else ""
+    up = up if up[:1] in "+-" else f"+{up}"
+    return up if up in ("+x", "-x", "+y", "-y", "+z", "-z") else default
+
+
 class Backend:
     """Reads one dataset folder in one format. Subclasses fill the attributes and implement the methods."""
 
     format: str = ""
     root: Path
+    up: str = "+z"              # the axis that points up in the stored points: "+x" ... "-z"
     affordances: list[str]      # canonical names, in the format's own order
     classes: list[str]
     splits: list[str]

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from affviz.core.arrays import label_problem
 from affviz.core.errors import (AffvizError, LabelError, Problem, ReadOnlyError, UnknownAffordanceError,
                                 UnknownSampleError, WriteError)
 from affviz.core.sample import Sample, Task
@@ -84,7 +85,7 @@ class Dataset(Sequence):
                                             fix=self._store.journal_error.fix))
 
     @classmethod
-    def load(cls, root: Path, open_backend: Callable[[], Backend]) -> "Dataset":
+    def load(cls, root: Path, open_backend: Callable[[], Backend]) -> Dataset:
         """Open with ``open_backend`` while no other process is half-way through rewriting the files, so what it
         reads and the journal agree; later saves re-open the same way when another process wrote the files."""
         store = Store(root)
@@ -96,6 +97,7 @@ class Dataset(Sequence):
 
     # --- reading -------------------------------------------------------------------------------------------
     format = property(lambda self: self._backend.format)
+    up = property(lambda self: self._backend.up, doc="the axis that points up in the points: '+x' ... '-z'")
     root = property(lambda self: self._backend.root)
     affordances = property(lambda self: list(self._backend.affordances))
     classes = property(lambda self: list(self._backend.classes))
@@ -110,7 +112,7 @@ class Dataset(Sequence):
         for sid in self._ids:
             yield self.sample(sid)
 
-    def __getitem__(self, key):  # type: ignore[override]
+    def __getitem__(self, key):
         if isinstance(key, slice):
             return [self.sample(sid) for sid in self._ids[key]]
         if isinstance(key, (int, np.integer)):
@@ -146,8 +148,9 @@ class Dataset(Sequence):
             if len(self._file_values) > _FILE_VALUES_SIZE:
                 self._file_values.popitem(last=False)
             affs = [aff for sid, aff in self._unsettled if sid == sample_id]
-            if affs:
-                for aff, (_, values) in self._store.journal.newest(sample_id, affs).items():
+            journal = self._store.journal  # there is one where a channel is unsettled
+            if affs and journal is not None:
+                for aff, (_, values) in journal.newest(sample_id, affs).items():
                     s.labels[aff] = _frozen(values)
             self._cache[sample_id] = s
             if len(self._cache) > _CACHE_SIZE:
@@ -339,21 +342,11 @@ class Dataset(Sequence):
             self._store.check_target(path)
 
     def _check_values(self, sample: Sample, aff: str, values) -> np.ndarray:
-        where = dict(file=self.root, entry=f"sample {sample.id!r}, affordance {aff!r}")
-        try:
-            arr = np.asarray(values, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise LabelError(f"label values are not numbers ({exc})", **where) from None
-        arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
-        if arr.ndim != 1 or arr.shape[0] != sample.num_points:
-            raise LabelError(f"got {arr.shape[0] if arr.ndim == 1 else arr.shape} label values, expected "
-                             f"{sample.num_points} (one per point)", **where)
-        if not np.isfinite(arr).all():
-            raise LabelError(f"{int((~np.isfinite(arr)).sum())} label values are NaN or infinite", **where)
-        if arr.min(initial=0) < 0 or arr.max(initial=0) > 1:
-            raise LabelError(f"label values must lie in [0, 1], got [{arr.min():g}, {arr.max():g}]", **where,
-                             fix="clip or rescale them")
-        return arr.astype(np.float32)
+        why = label_problem(values, sample.num_points)   # the rule the readers apply too
+        if why is not None:
+            raise LabelError(f"the label values {why}", file=self.root, entry=f"sample {sample.id!r}, affordance "
+                             f"{aff!r}", fix=f"pass {sample.num_points} values in [0, 1], one per point")
+        return np.asarray(values, dtype=np.float32).reshape(-1)
 
     @property
     def unsaved(self) -> list[tuple[str, str]]:
@@ -403,7 +396,7 @@ class Dataset(Sequence):
             self._backend.write_labels(changes, self._store)
         except AffvizError as exc:
             if len(changes) == 1:
-                errors = {k: exc for k in pending}
+                errors = dict.fromkeys(pending, exc)
             else:   # one sample whose file cannot be written must not hold the others back
                 for sid, affs in changes.items():
                     try:
@@ -418,6 +411,7 @@ class Dataset(Sequence):
     def _reload_backend(self) -> None:
         """Another process rewrote files since this one read them: read them again (under the write lock)."""
         marks = {p: _stat(p) for p in self._marks}   # before reading: a change while it reads is seen next time
+        assert self._reopen is not None  # callers check first
         backend = self._reopen()
         ids = list(backend.sample_ids())
         if ids != self._ids:
@@ -486,7 +480,7 @@ class Dataset(Sequence):
             raise AffvizError(f"revert(to={to!r}): use to='before' (undo the edit) or to='after' (restore it)")
         journal = self._store.journal
         edit = journal.get(edit_id) if journal is not None else None
-        if edit is None:
+        if journal is None or edit is None:
             raise AffvizError(f"no edit #{edit_id} in the journal", file=self.root)
         before, after = journal.values(edit_id)
         version = journal.version_of(edit_id)
@@ -512,7 +506,9 @@ class Dataset(Sequence):
         if not edits:
             raise AffvizError(f"the {affordance!r} labels of {sample_id!r} have no journaled edit: they are the "
                               "original", file=self.root)
-        before, after = self._store.journal.values(edits[0].id)
+        journal = self._store.journal
+        assert journal is not None  # the channel has journaled edits
+        before, after = journal.values(edits[0].id)
         what = "restore the original (as first opened)"
         return self._save(sample_id, edits[0].affordance, before if before is not None else np.zeros_like(after),
                           author=author, write=write, reverts=edits[0].id, tool="restore",
@@ -584,7 +580,7 @@ class Dataset(Sequence):
     def close(self) -> None:
         self._store.close()
 
-    def __enter__(self) -> "Dataset":
+    def __enter__(self) -> Dataset:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -1,4 +1,4 @@
-"""LASO (Li et al., CVPR 2024, "Language-guided Affordance Segmentation on 3D Object") — FORMATS.md §1.
+"""LASO (Li et al., CVPR 2024, "Language-guided Affordance Segmentation on 3D Object") — docs/formats.md §1.
 
 One flat folder: ``anno_{split}.pkl`` (a list of ``{shape_id, class, affordance, mask}``, one per labelled
 (shape, affordance) pair; the list order is the official sample index), ``objects_{split}.pkl``
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from affviz.core.affordances import canonical
-from affviz.core.arrays import outside_unit, unit_range_problem
+from affviz.core.arrays import label_problem
 from affviz.core.errors import AffvizError, FormatError, Problem, ReadOnlyError
 from affviz.core.sample import Sample, Task
 from affviz.formats._pickle import PickleStyle, dump_pickle, load_pickle, pickle_style, like_stored, sumsq
@@ -62,7 +62,7 @@ def detect(root: Path) -> bool:
             and any((root / f"objects_{s}.pkl").is_file() for s in SPLITS))
 
 
-def open(root: Path, *, setting: str = "seen", trusted: bool = False) -> "LasoBackend":  # noqa: A001
+def open(root: Path, *, setting: str = "seen", trusted: bool = False) -> LasoBackend:  # noqa: A001
     """Open a LASO folder.
 
     ``setting``: ``"seen"`` (the release as is) or ``"unseen"`` (train without the pairs in ``UNSEEN_TRAIN_DROPS``).
@@ -73,6 +73,7 @@ def open(root: Path, *, setting: str = "seen", trusted: bool = False) -> "LasoBa
 
 class LasoBackend(Backend):
     format = NAME
+    up = "+y"   # ShapeNet / PartNet objects are y-up
 
     def __init__(self, root: Path, *, setting: str = "seen", trusted: bool = False):
         if str(setting).lower() not in ("seen", "unseen"):
@@ -166,7 +167,7 @@ class LasoBackend(Backend):
             try:
                 shape_id, cls, aff_name, mask = e["shape_id"], e["class"], e["affordance"], e["mask"]
                 aff = affs.get(aff_name, "")
-                shape = shapes.get(shape_id, ())
+                shape: tuple[str, str, int] | tuple[()] | None = shapes.get(shape_id, ())  # (): not seen yet
             except (KeyError, TypeError, IndexError):  # not a dict, a key missing, an unhashable value
                 self._bad_entry(e, anno_path, i)
                 continue
@@ -184,10 +185,12 @@ class LasoBackend(Backend):
                 key = str(shape_id)
                 n = self._check_points(objects, key, obj_path, anno_path, i)
                 shape = shapes[shape_id] = None if n is None else (f"{split}/{key}", key, n)
-            if shape is None:
+            if not shape:  # None: its points are unusable (said once)
                 continue
             sid, key, n = shape
-            if type(mask) is not np.ndarray or mask.size != n or mask.dtype.kind != "f" or mask.ndim > 2:
+            # The shape rule of core.arrays.label_problem, inline: the range is checked when the sample is read.
+            if type(mask) is not np.ndarray or mask.size != n or mask.dtype.kind != "f" or mask.ndim > 2 or \
+                    (mask.ndim == 2 and 1 not in mask.shape):
                 if not self._odd_mask(mask, n, anno_path, i, f"{oname}[{key!r}]"):
                     continue
             elif not isfinite(sumsq(mask)) and not np.isfinite(mask).all():
@@ -232,23 +235,11 @@ class LasoBackend(Backend):
 
     def _odd_mask(self, mask: Any, n: int, anno_path: Path, i: int, points_name: str) -> bool:
         """Masks that are not float arrays: True if still usable (a list, an int array), else a Problem."""
-        try:
-            arr = np.asarray(mask)
-        except (TypeError, ValueError):
-            arr = None
-        if arr is None or arr.dtype.kind not in "fiub":
-            what = f"a {type(mask).__name__}" if arr is None else f"an array of dtype {arr.dtype}"
-            self.problems.append(Problem(f"mask is {what}, not numbers; the entry is left out", file=anno_path,
-                                         entry=i))
-            return False
-        if arr.size != n or arr.ndim > 2:
-            self.problems.append(Problem(f"mask has {arr.size} values, expected {n} to match {points_name}; "
-                                         "the entry is left out", file=anno_path, entry=i))
-            return False
-        why = unit_range_problem(arr)
+        why = label_problem(mask, n)
         if why:
-            self.problems.append(Problem(f"mask is not soft labels: {why}; the entry is left out", file=anno_path,
-                                         entry=i, fix="replace them with scores in [0, 1]"))
+            self.problems.append(Problem(f"mask {why}, to match {points_name}; the entry is left out",
+                                         file=anno_path, entry=i, fix="replace it with scores in [0, 1], one per "
+                                                                     "point of the shape"))
             return False
         return True
 
@@ -307,8 +298,8 @@ class LasoBackend(Backend):
             mask = anno[idx[0]]["mask"]
             # Values outside [0, 1] are found here, not at opening: the check costs as much as the rest of the
             # opening loop (see ``affviz bench laso-open``); ``affviz info`` reads every sample and lists them all.
-            if isinstance(mask, np.ndarray) and outside_unit(mask) and (why := unit_range_problem(mask)):
-                self._report(Problem(f"mask is not soft labels: {why}; the sample is shown without its {aff!r} "
+            if isinstance(mask, np.ndarray) and (why := label_problem(mask, mask.size)):
+                self._report(Problem(f"mask {why}; the sample is shown without its {aff!r} "
                                      "labels", file=self.root / f"anno_{split}.pkl", entry=idx[0],
                                      fix="store scores in [0, 1]; or label it again here and save (that writes "
                                          "every entry of the pair)"))
@@ -371,7 +362,7 @@ class LasoBackend(Backend):
             try:
                 for i, values in edits.items():
                     anno[i]["mask"] = like_stored(values, old[i])
-                store.replace(path, lambda f: dump_pickle(anno, f, self._style[split]))
+                store.replace(path, lambda f, anno=anno, style=self._style[split]: dump_pickle(anno, f, style))  # type: ignore[misc]  # mypy#15459
             except BaseException:
                 for i, mask in old.items():  # the file is unchanged: so is the in-memory copy
                     anno[i]["mask"] = mask

@@ -28,11 +28,12 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from affviz.core import surface
 from affviz.core.affordances import CANONICAL, canonical
-from affviz.core.arrays import MAX_ARRAY_BYTES, read_npy, read_npz_member
+from affviz.core.arrays import MAX_ARRAY_BYTES, label_problem, read_npy, read_npz_member
 from affviz.core.errors import FormatError, LabelError, Problem, ReadOnlyError, WriteError
 from affviz.core.sample import InteractionImage, Mesh, Sample, Task
-from affviz.formats.base import Backend, Changes, finite_points
+from affviz.formats.base import Backend, Changes, finite_points, up_axis
 from affviz.formats.piad import LazyBoxImage
 from affviz.store import Store
 
@@ -63,24 +64,8 @@ def _seed(sample_id: str) -> int:
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, *, seed: int) -> np.ndarray:
-    """``count`` points uniformly on a triangle mesh's surface, deterministic for a seed. Returns (count, 3) float32.
-
-    Written out (instead of ``trimesh.sample``) so the points depend only on numpy's PCG64 ``random()`` stream.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    tri = v[np.asarray(faces, dtype=np.int64)]
-    a, ab, ac = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    area = 0.5 * np.linalg.norm(np.cross(ab, ac), axis=1)
-    total = float(area.sum()) if len(area) else 0.0
-    if not np.isfinite(total) or total <= 0:
-        raise ValueError("the mesh has no surface area (no triangles, or NaN vertices)")
-    rng = np.random.default_rng(seed)
-    face = np.searchsorted(np.cumsum(area) / total, rng.random(count), side="right").clip(0, len(area) - 1)
-    u, w = rng.random(count), rng.random(count)
-    flip = u + w > 1  # fold the far half of the parallelogram back into the triangle
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    pts = a[face] + u[:, None] * ab[face] + w[:, None] * ac[face]
-    return pts.astype(np.float32)
+    """The (count, 3) float32 points of a mesh-only sample: :func:`affviz.core.surface.sample_surface`."""
+    return surface.sample_surface(vertices, faces, count, seed=seed)[0].astype(np.float32)
 
 
 def _ply_has_faces(path: Path) -> bool:
@@ -160,11 +145,14 @@ def read_points(path: Path) -> np.ndarray:
         elif suffix == ".ply":
             import trimesh  # lazily: importing trimesh costs more than opening a dataset should
 
-            pts = np.asarray(trimesh.load(path, file_type="ply", process=False).vertices)
+            geometry = trimesh.load(path, file_type="ply", process=False)
+            if not isinstance(geometry, (trimesh.Trimesh, trimesh.PointCloud)):
+                raise FormatError(f"holds a {type(geometry).__name__}, not a point cloud or a mesh", file=path)
+            pts = np.asarray(geometry.vertices)
         elif suffix == ".pcd":
             import open3d  # lazily, and only for .pcd
 
-            pts = np.asarray(open3d.io.read_point_cloud(str(path)).points)
+            pts = np.asarray(open3d.io.read_point_cloud(path).points)
             if len(pts) == 0:
                 raise FormatError("open3d read no points from it", file=path, fix="check the file, or save it as PLY")
         elif suffix in (".xyz", ".txt", ".pts"):
@@ -231,6 +219,7 @@ class NativeBackend(Backend):
         self._dirty = False  # the in-memory manifest names files the one on disk does not (yet)
         self.manifest_path = self.root / MANIFEST
         self._on_disk = self.manifest_path.is_file()
+        self._text: str | None   # the manifest file's text, as read (None: no file yet)
         if self._on_disk:
             self._text, self._manifest = self._read_manifest()
         else:
@@ -238,6 +227,10 @@ class NativeBackend(Backend):
         self.name = str(self._manifest.get("name") or self.root.resolve().name)
         self._entries: dict[str, _Entry] = {}
         self._load_samples()
+        meta = self._manifest.get("meta")   # the dataset's "up", else its first sample's, else z-up
+        first = next(iter(self._entries.values()), None)
+        self.up = up_axis((meta.get("up") if isinstance(meta, dict) else None)
+                          or (first.meta.get("up") if first is not None else None))
         if check_points:
             self._check_all_points()
         for e in self._entries.values():  # one read of each labels file: names, and checks where N is known
@@ -389,7 +382,7 @@ class NativeBackend(Backend):
             z = np.load(e.labels, allow_pickle=False)
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise ValueError("it is not an .npz archive")
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - a broken file is reported as the sample's problem
             e.labels_error = f"cannot read the labels file ({exc})"
             self._problem(f"{e.labels_error}; the sample is opened without labels", file=e.labels,
                           entry=f"sample {e.id!r}", fix="fix or remove the file (an .npz written by numpy.savez)")
@@ -417,22 +410,23 @@ class NativeBackend(Backend):
     def _load_labels(self, e: _Entry, n: int) -> dict[str, np.ndarray]:
         """Valid label channels of a sample, float32 (n,). Channels that are not are reported and left out."""
         z = self._open_labels(e)
-        if z is None:
+        if z is None or e.labels is None:
             return {}
         out: dict[str, np.ndarray] = {}
         where = f"sample {e.id!r}"
         bad: dict[str, str] = {}
         with z:
             for aff, key in e.keys.items():
+                why: str | None
                 try:   # the member's header is checked first: a huge claimed shape is refused unread
                     arr = read_npz_member(z, key, name=e.labels,
-                                          expect=lambda shape, dtype, n=n: _label_count(shape, n))
+                                          expect=lambda shape, dtype, n=n: _label_count(shape, n))  # type: ignore[misc]  # mypy#15459
                 except FormatError as exc:  # object arrays (pickles), corrupt members, wrong sizes
                     why = exc.problem
                 except Exception as exc:  # noqa: BLE001 — zipfile raises many kinds for corrupt archives
                     why = f"cannot read it ({exc})"
                 else:
-                    why = self._label_problem(arr, n)
+                    why = label_problem(arr, n)
                 if why is not None:
                     bad[aff] = why
                     self._problem(f"labels {key!r}: {why}; this affordance is left out", file=e.labels, entry=where,
@@ -442,21 +436,6 @@ class NativeBackend(Backend):
         e.bad = bad
         e.positive = {a for a, v in out.items() if np.any(v >= 0.5)}
         return out
-
-    @staticmethod
-    def _label_problem(arr: np.ndarray, n: int) -> str | None:
-        if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_) or np.iscomplexobj(arr):
-            return f"dtype {arr.dtype} is not real numbers"
-        if arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape[1] != 1):
-            return f"shape {arr.shape}, expected ({n},)"
-        if arr.shape[0] != n:
-            return f"has {arr.shape[0]} values, expected {n} (one per point)"
-        values = arr.astype(np.float64, copy=False)
-        if not np.isfinite(values).all():
-            return f"{int((~np.isfinite(values)).sum())} values are NaN or infinite"
-        if n and (values.min() < 0 or values.max() > 1):
-            return f"values lie in [{values.min():g}, {values.max():g}], expected [0, 1]"
-        return None
 
     def _vocabulary(self, extra: Sequence[str]) -> list[str]:
         declared = self._manifest.get("affordances")
@@ -513,7 +492,7 @@ class NativeBackend(Backend):
         if not isinstance(items, list):
             self._problem("'images' must be a list; no images", entry="images")
             return []
-        out = []
+        out: list[InteractionImage] = []
         for i, item in enumerate(items):
             where = f"images[{i}]"
             try:
@@ -537,16 +516,17 @@ class NativeBackend(Backend):
                     boxes[name] = None
                 box = boxes[name]
                 if box is not None and (box[2] < box[0] or box[3] < box[1]):   # normalised, and said
-                    boxes[name] = (min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3]))
+                    ordered = (min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3]))
+                    boxes[name] = ordered
                     self._problem(f"{name} {list(item[name])} has its corners in reverse order; it is read as "
-                                  f"{list(boxes[name])}", entry=where, fix="write boxes as [x1, y1, x2, y2] with "
+                                  f"{list(ordered)}", entry=where, fix="write boxes as [x1, y1, x2, y2] with "
                                                                           "x1 <= x2 and y1 <= y2")
             meta = {k: v for k, v in item.items() if k not in ("path", "class", "affordance", *boxes)}
             # Boxes are checked against the image's size (its header) when first used, or by ``affviz info``.
             out.append(LazyBoxImage(path=path, affordance=_aff_name(item["affordance"]),
                                     object_class=cls.strip().lower(), meta=meta,
                                     boxes=(boxes["subject_box"], boxes["object_box"]),
-                                    on_problem=lambda exc, kind, where=where: self._problem(
+                                    on_problem=lambda exc, kind, where=where: self._problem(  # type: ignore[misc]  # mypy#15459
                                         exc.problem, file=self.manifest_path if kind == "box" else exc.file,
                                         entry=where, fix=exc.fix)))
         return out
@@ -680,7 +660,7 @@ class NativeBackend(Backend):
             return str(path)
 
     @staticmethod
-    def _replace(store: Store, path: Path, write: Callable[[BinaryIO], None]) -> None:
+    def _replace(store: Store, path: Path, write: Callable[[BinaryIO], object]) -> None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except PermissionError as exc:
@@ -754,7 +734,7 @@ class NativeBackend(Backend):
                 # Labels are per point: pin the sampled points the labels were drawn on.
                 pts, _ = self._geometry(e, with_mesh=False)
                 path = self._new_file("points", sid, ".npy")
-                self._replace(store, path, lambda f, pts=pts: np.save(f, pts, allow_pickle=False))
+                self._replace(store, path, lambda f, pts=pts: np.save(f, pts, allow_pickle=False))  # type: ignore[misc]  # mypy#15459
                 e.points, e.raw["points"], self._dirty = path, self._rel(path), True
             src = e.labels
             old: dict[str, np.ndarray] = {}
@@ -789,8 +769,8 @@ def detect(root: Path) -> bool:
     return (root / MANIFEST).is_file() or next(_walk_geometry(root), None) is not None
 
 
-def open(root: Path, *, num_points: int = DEFAULT_NUM_POINTS, check_points: bool = True,
-         affordances: Sequence[str] = ()) -> NativeBackend:  # noqa: A001 - the registry's name
+def open(root: Path, *, num_points: int = DEFAULT_NUM_POINTS, check_points: bool = True,  # noqa: A001 - the registry's name
+         affordances: Sequence[str] = ()) -> NativeBackend:
     """Open a native affviz folder (with ``affviz.json``) or a plain folder of meshes and point clouds.
 
     ``num_points``: points sampled from the surface of a sample that has a mesh but no points file (2048).

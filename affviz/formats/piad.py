@@ -1,4 +1,4 @@
-"""PIAD (IAG-Net: Yang et al., ICCV 2023, "Grounding 3D Object Affordance from 2D Interactions") — FORMATS.md §2.
+"""PIAD (IAG-Net: Yang et al., ICCV 2023, "Grounding 3D Object Affordance from 2D Interactions") — docs/formats.md §2.
 
 ``Data/{Seen,Unseen}/`` holds six list files, one relative path per line: ``Img_{Train,Test}.txt`` (jpg),
 ``Box_{Train,Test}.txt`` (LabelMe json, aligned line by line with ``Img_*``) and ``Point_{Train,Test}.txt`` (point
@@ -25,15 +25,14 @@ from __future__ import annotations
 import json
 import os
 import re
-import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
-from struct import error as struct_error
 
 import numpy as np
 
 from affviz.core.affordances import canonical
 from affviz.core.errors import AffvizError, FormatError, Problem, ReadOnlyError
+from affviz.core.images import check_image, image_size
 from affviz.core.sample import Box, InteractionImage, Sample, Task
 from affviz.formats.base import Backend, Changes, read_text_lines
 from affviz.store import Store
@@ -64,7 +63,7 @@ def detect(root: Path) -> bool:
     return find_setting_dir(root, SETTINGS, _has_lists) is not None or _has_lists(root)
 
 
-def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> "PiadBackend":  # noqa: A001
+def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> PiadBackend:  # noqa: A001
     """Open a PIAD folder: the folder holding ``Data/``, ``Data/`` itself, or a setting folder (``Data/Seen``).
 
     ``setting``: ``"Seen"`` (default) or ``"Unseen"``; ignored when ``root`` is itself a folder of list files.
@@ -89,6 +88,7 @@ def _has_lists(folder: Path) -> bool:
 
 class PairedBackend(Backend):
     """What PIAD and PIADv2 share: samples indexed from list files, lazily parsed, with problems recorded once."""
+    up = "+y"   # ShapeNet / PartNet-derived objects, as the other official datasets: y-up
 
     root: Path
     setting: str
@@ -390,7 +390,7 @@ class PiadBackend(PairedBackend):
             except OSError as exc:
                 raise FormatError(f"cannot read the point file ({exc.strerror or exc})", file=path) from None
             new = rewrite_columns(data, columns, file=path)
-            store.replace(path, lambda f, new=new: f.write(new))
+            store.replace(path, lambda f, new=new: f.write(new))  # type: ignore[misc]  # mypy#15459
 
 
 def rewrite_columns(data: bytes, columns: dict[int, np.ndarray], *, file: Path) -> bytes:
@@ -551,7 +551,7 @@ class LazyBoxImage(InteractionImage):
     file that is not an image, too large, or truncated.
     """
 
-    def __init__(self, *, on_problem: Callable[[FormatError, str], None] | None = None,
+    def __init__(self, *, on_problem: Callable[[FormatError, str], object] | None = None,
                  boxes: tuple[Box | None, Box | None] | None = None, **fields):
         super().__init__(**fields)
         self._on_problem = on_problem
@@ -605,8 +605,8 @@ class LazyBoxImage(InteractionImage):
         boxes[index] = value
         self._boxes = (boxes[0], boxes[1])
 
-    subject_box = property(lambda self: self._load()[0], lambda self, v: self._set(0, v))  # type: ignore[assignment]
-    object_box = property(lambda self: self._load()[1], lambda self, v: self._set(1, v))  # type: ignore[assignment]
+    subject_box = property(lambda self: self._load()[0], lambda self, v: self._set(0, v))
+    object_box = property(lambda self: self._load()[1], lambda self, v: self._set(1, v))
 
 
 # --- image files ----------------------------------------------------------------------------------------------------
@@ -632,53 +632,3 @@ def box_problem(box: Box, size: tuple[int, int] | None) -> str | None:
     return None
 
 
-def _open_image(path: Path):
-    from PIL import Image
-
-    with warnings.catch_warnings():  # PIL warns of bombs above its own limit; the callers check theirs
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-        return Image.open(path)      # reads the header only
-
-
-def image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from the image file's header, or None if it cannot be read (:func:`check_image` says why)."""
-    try:
-        with _open_image(path) as im:
-            return im.size
-    except Exception:  # noqa: BLE001 — PIL raises many kinds (and DecompressionBombError) for bad files
-        return None
-
-
-def check_image(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file that decodes in full (a JPEG at 1/8 scale: the whole file is still read).
-
-    Raises FormatError naming the file: missing, not an image, more than ``affviz.core.images.MAX_PIXELS`` pixels
-    (refused from the header, before decoding), or truncated.
-    """
-    from PIL import Image, UnidentifiedImageError
-
-    from affviz.core.images import MAX_PIXELS
-
-    fix = "restore the image, or save it again as JPEG or PNG"
-    try:
-        with _open_image(path) as im:
-            w, h = im.size
-            if w * h > MAX_PIXELS:
-                raise FormatError(f"the image is {w} x {h} pixels ({w * h / 1e6:.1f} Mpixel); affviz reads images "
-                                  f"up to {MAX_PIXELS / 1e6:g} Mpixel, so it is not shown", file=path,
-                                  fix="scale it down (e.g. to 4000 pixels on the long side)")
-            if im.format == "JPEG":
-                im.draft("RGB", (max(1, w // 8), max(1, h // 8)))
-            im.load()
-            return w, h
-    except FormatError:
-        raise
-    except Image.DecompressionBombError as exc:
-        raise FormatError(f"the image is too large to decode ({exc})", file=path,
-                          fix="scale it down (e.g. to 4000 pixels on the long side)") from None
-    except FileNotFoundError:
-        raise FormatError("the image file does not exist", file=path, fix=fix) from None
-    except UnidentifiedImageError:
-        raise FormatError("is not an image affviz can read (JPEG, PNG, ...)", file=path, fix=fix) from None
-    except (OSError, ValueError, SyntaxError, EOFError, struct_error) as exc:
-        raise FormatError(f"the image cannot be decoded ({exc})", file=path, fix=fix) from None

@@ -1,4 +1,4 @@
-"""PIADv2 (Shao et al., CVPR 2025, GREAT "Geometry-Intention Collaborative Inference ...") — FORMATS.md §3.
+"""PIADv2 (Shao et al., CVPR 2025, GREAT "Geometry-Intention Collaborative Inference ...") — docs/formats.md §3.
 
 ``Data/{Seen,Unseen_aff,Unseen_obj}/`` holds, per split (Seen: train, val, test; Unseen_*: train, test),
 ``Img_{split}.txt`` and ``Point_{split}.txt`` (one relative path per line) and ``hk_{split}.txt`` / ``ok_{split}.txt``
@@ -56,7 +56,7 @@ def detect(root: Path) -> bool:
     return find_setting_dir(root, SETTINGS, _has_lists) is not None or _has_lists(root)
 
 
-def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> "Piadv2Backend":  # noqa: A001
+def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> Piadv2Backend:  # noqa: A001
     """Open a PIADv2 folder: the folder holding ``Data/``, ``Data/`` itself, or a setting folder (``Data/Seen``).
 
     ``setting``: ``"Seen"`` (default), ``"Unseen_aff"`` or ``"Unseen_obj"``; ignored when ``root`` is itself a folder
@@ -152,7 +152,7 @@ class Piadv2Backend(PairedBackend):
             img = LazyBoxImage(path=path, affordance=aff, object_class=obj,
                                box_file=beside if beside.is_file() else None,
                                meta={"list_file": list_file.name, "line": i + 1},
-                               on_problem=lambda exc, kind, where=f"{list_file.name} line {i + 1}": self.problem(
+                               on_problem=lambda exc, kind, where=f"{list_file.name} line {i + 1}": self.problem(  # type: ignore[misc]  # mypy#15459
                                    exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
                                    fix=exc.fix))
             self._group_images.setdefault((split, obj, aff), []).append(img)
@@ -303,7 +303,7 @@ class Piadv2Backend(PairedBackend):
             old = arr[:, LABEL_COLUMN]
             # Keep the stored value wherever it already reads as the new float32 (a float64 file keeps its digits).
             arr[:, LABEL_COLUMN] = np.where(old.astype(np.float32) == values, old, values.astype(arr.dtype))
-            store.replace(path, lambda f, arr=arr, version=version:
+            store.replace(path, lambda f, arr=arr, version=version:  # type: ignore[misc]  # mypy#15459
                           np.lib.format.write_array(f, arr, version=version, allow_pickle=False))
 
 

@@ -84,7 +84,8 @@ def _check_image(img: InteractionImage, errors: list[dict]) -> None:
     if verify is not None:
         verify()
         return
-    from affviz.formats.piad import box_problem, check_image
+    from affviz.core.images import check_image
+    from affviz.formats.piad import box_problem
 
     try:
         size = check_image(img.path)

@@ -103,7 +103,9 @@ class RefSetAbstractionMsg(nn.Module):
             g_xyz = ref_index_points(xyz, idx) - new_xyz.reshape(B, S, 1, 3)
             g = g_xyz if points is None else torch.cat([ref_index_points(points, idx), g_xyz], -1)
             g = g.permute(0, 3, 2, 1)  # (B, C, K, S)
-            for conv, bn in zip(self.conv_blocks[i], self.bn_blocks[i]):
+            convs, bns = self.conv_blocks[i], self.bn_blocks[i]
+            assert isinstance(convs, nn.ModuleList) and isinstance(bns, nn.ModuleList)
+            for conv, bn in zip(convs, bns):
                 g = F.relu(bn(conv(g)))
             outs.append(g.max(2).values)
         return new_xyz.transpose(1, 2), torch.cat(outs, 1)
@@ -183,6 +185,7 @@ def randomize_batchnorm(module: nn.Module, generator: torch.Generator) -> None:
         for m in module.modules():
             if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
                 n = m.num_features
+                assert m.running_mean is not None and m.running_var is not None  # track_running_stats
                 m.running_mean.copy_(torch.rand(n, generator=generator) - 0.5)
                 m.running_var.copy_(torch.rand(n, generator=generator) * 1.5 + 0.5)
                 m.weight.copy_(torch.rand(n, generator=generator) + 0.5)

@@ -1,13 +1,89 @@
 """The grounding-model protocol every model in affviz follows (built-in defaults, reference ports, plugins)."""
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from affviz.core.sample import Box
+from affviz.core.arrays import label_fault
+from affviz.core.errors import AffvizError
+from affviz.core.sample import Box, InteractionImage
 
 INPUTS = frozenset({"text", "image", "boxes", "knowledge"})
+
+
+_SCORES_LEAD = {"type": "something that is not real numbers", "shape": "scores of the wrong shape",
+                "length": "scores of the wrong length", "range": "scores that are not in [0, 1]"}
+
+
+def check_scores(out: object, n: int, *, who: str, entry: object = None,
+                 file: str | os.PathLike | None = None) -> np.ndarray:
+    """A model's output (or saved prediction) as float32 (n,), or an AffvizError saying ``who`` ("pointrefer
+    returned", "holds") produced what: not real numbers (complex, objects), the wrong shape or length, NaN / inf,
+    or scores outside [0, 1] (no metric of the field is defined on them; never clipped silently). The rule of a
+    label channel (:func:`affviz.core.arrays.label_fault`); (n, 1) and (1, n) are accepted, as the references
+    output."""
+    try:
+        arr = np.asarray(out)
+    except Exception as exc:  # noqa: BLE001 — whatever a model returned
+        raise AffvizError(f"{who} {type(out).__name__}, not an array of scores ({exc})", entry=entry,
+                          file=file) from None
+    fault = label_fault(arr, n)
+    if fault is not None:
+        kind, detail = fault
+        raise AffvizError(f"{who} {_SCORES_LEAD[kind]} ({detail})" if kind != "range" else
+                          f"{who} {_SCORES_LEAD[kind]}: {detail}", entry=entry, file=file,
+                          fix="return one score in [0, 1] per point (e.g. a sigmoid)")
+    return arr.reshape(-1).astype(np.float32)
+
+
+class MissingInput(AffvizError):
+    """The query lacks an input the model reads (``input``: "text", "image" or "task"): the model is not run."""
+
+    def __init__(self, problem: str, *, input: str, **where):  # noqa: A002 - the attribute's public name
+        super().__init__(problem, **where)
+        self.input = input
+
+
+def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | None = None,
+                image: np.ndarray | InteractionImage | None = None, boxes: Mapping[str, Box | None] | None = None,
+                knowledge: dict | None = None, entry: object = None) -> dict:
+    """The keyword arguments of ``predict`` for a model reading ``inputs``: what it reads, nothing else.
+
+    One policy for ``affviz eval``, training's check and the viewer: a model whose question, image or task is
+    missing is not run — :class:`MissingInput` says which (eval lists the task as skipped, the viewer says it in the
+    model's pane). ``task`` is a task id (saved predictions answer by it); ``image`` an (H, W, 3) array or a
+    dataset's :class:`InteractionImage`, read only when the model reads images, its boxes then the default
+    ``boxes``; ``boxes`` drops unknown (None) boxes; ``knowledge`` is passed when given. ``entry`` names the task
+    in the error.
+    """
+    q: dict = {}
+    if "text" in inputs:
+        if not text or not text.strip():
+            raise MissingInput("needs a question", input="text", entry=entry)
+        q["text"] = text
+    if "image" in inputs:
+        if image is None:
+            raise MissingInput("needs an image", input="image", entry=entry)
+        if isinstance(image, InteractionImage):
+            from affviz.core.images import read_image
+
+            if boxes is None:
+                boxes = {"subject": image.subject_box, "object": image.object_box}
+            image = read_image(image.path)   # pixel count checked before decoding
+        q["image"] = image
+        if "boxes" in inputs:
+            q["boxes"] = {k: v for k, v in (boxes or {}).items() if v is not None}
+    if "task" in inputs:
+        if task is None:
+            raise MissingInput("no saved prediction for this task: the query is not one of the dataset's tasks",
+                               input="task", entry=entry)
+        q["task"] = task
+    if "knowledge" in inputs and knowledge is not None:
+        q["knowledge"] = knowledge
+    return q
 
 
 @runtime_checkable

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from affviz.core.errors import FormatError
 from affviz.models.registry import ModelError
 
-__all__ = ["read_checkpoint", "fix_reference_keys", "load_reference_weights", "TRUST_ENV_VAR"]
+__all__ = ["load_torch_file", "read_checkpoint", "fix_reference_keys", "load_reference_weights", "TRUST_ENV_VAR"]
 
 TRUST_ENV_VAR = "AFFVIZ_TRUST_CHECKPOINTS"
 _SHOW = 10  # keys listed per kind of mismatch
@@ -39,7 +39,15 @@ def fix_reference_keys(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
-def _torch_load(path: Path, trusted: bool):
+def load_torch_file(path: str | Path, *, allow_pickles: bool | None = None):
+    """What a ``torch.save`` file holds, on the CPU: the one place affviz reads a checkpoint file (reference ports,
+    default models, resume snapshots, the image encoder's weights).
+
+    Read with ``weights_only=True`` (tensors and plain containers; no code runs). A file that needs full unpickling
+    is read that way only with ``allow_pickles=True``, or with None when ``$AFFVIZ_TRUST_CHECKPOINTS=1``; False
+    never unpickles. FormatError naming the file: missing, a folder, unreadable, not a checkpoint, or refused.
+    """
+    path = Path(path)
     try:
         return torch.load(str(path), map_location="cpu", weights_only=True)
     except FileNotFoundError as exc:
@@ -50,20 +58,23 @@ def _torch_load(path: Path, trusted: bool):
                           fix="give the .pt/.pth file inside it") from exc
     except PermissionError as exc:
         raise FormatError("the checkpoint file cannot be read (permission denied)", file=path) from exc
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds for corrupt or non-torch files
+    except Exception as exc:  # torch raises many kinds for corrupt or non-torch files
         blocked = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
         if blocked is None:
             detail = re.search(r"WeightsUnpickler error:\s*(.+)", str(exc))
             reason = detail.group(1).strip() if detail else _first_line(exc)
             raise FormatError(f"not a readable PyTorch checkpoint ({reason})", file=path,
                               fix="is the file complete? re-download or re-save it") from exc
-        if not (trusted or os.environ.get(TRUST_ENV_VAR) == "1"):
+        if allow_pickles is False:
+            raise FormatError(f"it holds a pickled Python object ({blocked.group(1)}) beyond tensors and plain "
+                              "data, which affviz never unpickles here", file=path) from None
+        if not (allow_pickles or os.environ.get(TRUST_ENV_VAR) == "1"):
             raise FormatError(f"the checkpoint holds a pickled Python object ({blocked.group(1)}) beyond tensors "
                               "and plain containers, which is not unpickled by default", file=path,
                               fix=f"if you trust this file, set {TRUST_ENV_VAR}=1 to unpickle it fully") from exc
     try:
         return torch.load(str(path), map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # re-raised as the file's problem
         raise FormatError(f"not a readable PyTorch checkpoint ({type(exc).__name__}: {_first_line(exc)})",
                           file=path) from exc
 
@@ -86,7 +97,7 @@ def read_checkpoint(path: str | Path, *, trusted: bool = False) -> dict[str, Ten
     when it is missing, unreadable or holds no state dict.
     """
     path = Path(path)
-    obj = _torch_load(path, trusted)
+    obj = load_torch_file(path, allow_pickles=True if trusted else None)
     state = None
     if isinstance(obj, Mapping):
         for key in ("model", "state_dict"):

@@ -224,11 +224,11 @@ Output (N,) in [0, 1]; deterministic for a seed."""
             from tqdm import tqdm
 
             it = tqdm(it, desc="image features", unit="image", file=sys.stderr, leave=False)
-        from affviz.evaluation import load_image
+        from affviz.core.images import read_image
 
         for key in it:
             im = unique[key]
-            rgb = load_image(im)
+            rgb = read_image(im.path)
             for flip in (False, True):
                 fmap = self.encoder.features(rgb, flip=flip)
                 obj, subj = image_boxes({"object": im.object_box, "subject": im.subject_box}, rgb.shape[1],
@@ -263,9 +263,9 @@ Output (N,) in [0, 1]; deterministic for a seed."""
 
     def meta(self) -> dict:
         n = len({str(im.path) for ims in self.images.values() for im in ims})
-        return {"data_notes": [f"Queries: the {n} interaction images of the train instances ({len(self.images)} "
-                               "(class, affordance) pairs); an object is paired with any image of its (class, "
-                               "affordance) from the train split, mirrored with probability 0.5, boxes jittered by "
-                               f"up to {self.BOX_JITTER:.0%} of their size. The test split is evaluated on each "
-                               "task's image (another instance of the class, one pass)."],
+        return {"data_notes": [(f"Queries: the {n} interaction images of the train instances ({len(self.images)} "
+                                "(class, affordance) pairs); an object is paired with any image of its (class, "
+                                "affordance) from the train split, mirrored with probability 0.5, boxes jittered by "
+                                f"up to {self.BOX_JITTER:.0%} of their size. The test split is evaluated on each "
+                                "task's image (another instance of the class, one pass).")],
                 "aux_loss": f"{self.CLS_WEIGHT:g} x affordance cross-entropy (cls head)"}

@@ -150,6 +150,6 @@ Output (N,) in [0, 1]; deterministic for a seed (farthest point sampling starts 
 
     def meta(self) -> dict:
         n_q = sum(len(q) for q in self.questions.values())
-        return {"data_notes": [f"Queries: the {n_q} questions of the {len(self.questions)} (class, affordance) "
-                               f"pairs of the train objects, Question0 drawn with probability {self.Q0}, the other "
-                               "paraphrases uniformly otherwise; the test split is evaluated on Question0."]}
+        return {"data_notes": [(f"Queries: the {n_q} questions of the {len(self.questions)} (class, affordance) "
+                                f"pairs of the train objects, Question0 drawn with probability {self.Q0}, the other "
+                                "paraphrases uniformly otherwise; the test split is evaluated on Question0.")]}

@@ -52,6 +52,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -64,6 +65,9 @@ from affviz.models.reference import N_POINTS, fps_generator, randomise_batchnorm
 from affviz.models.pointnet2 import FeaturePropagation, PointNet2Encoder, StartIndex
 from affviz.models.registry import ModelError, register_model
 from affviz.models.resnet import ImgEncoder
+
+if TYPE_CHECKING:
+    from transformers import PreTrainedModel
 
 __all__ = ["GREAT", "GREATModel", "create", "N_PHRASES"]
 
@@ -187,7 +191,7 @@ class TextEncoder(nn.Module):
     (Linear hidden -> emb_dim, LayerNorm eps 1e-12) on ``pooler_output``. The tokenizer is kept outside the
     state dict, as in the reference."""
 
-    def __init__(self, roberta: nn.Module, tokenizer, emb_dim: int = 512):
+    def __init__(self, roberta: PreTrainedModel, tokenizer, emb_dim: int = 512):
         super().__init__()
         self.text_encoder = roberta
         self.text_resizer = nn.Sequential(nn.Linear(int(roberta.config.hidden_size), emb_dim),
@@ -218,7 +222,7 @@ def split_human_knowledge(hk) -> list[str]:
 class GREAT(nn.Module):
     """GREAT with the reference's state-dict names. ``forward(img, xyz, text_human, text_object)`` -> (B, 2048)."""
 
-    def __init__(self, roberta_hk: nn.Module, roberta_ok: nn.Module, tokenizer, *, n_p: int = 64,
+    def __init__(self, roberta_hk: PreTrainedModel, roberta_ok: PreTrainedModel, tokenizer, *, n_p: int = 64,
                  emb_dim: int = 512, proj_dim: int = 512, num_heads: int = 4, normal_channel: bool = False):
         super().__init__()
         if emb_dim != 512:
@@ -253,7 +257,10 @@ class GREAT(nn.Module):
             raise ValueError(f"GREAT: {B} images; give one hk line and one ok sentence per sample")
         f_i = self.img_encoder(img).reshape(B, self.emb_dim, -1)  # (B, 512, 49)
         levels = self.point_encoder(xyz, start_index=start_index, generator=generator)
-        t_h, t_o = encoded if encoded is not None else self.encode_knowledge(text_human, text_object)
+        if encoded is None:
+            assert text_human is not None and text_object is not None  # checked above
+            encoded = self.encode_knowledge(text_human, text_object)
+        t_h, t_o = encoded
         t_h_, t_o_ = self.affordance_dictionary_fusion(t_h, t_o)
         i_h = self.img_text_fusion(f_i, t_h_)
         return self.decoder(t_o_, i_h, levels)
@@ -335,7 +342,7 @@ class GREATModel:
         dtype = np.float64 if p.dtype == np.float64 else np.float32  # pc_normalize in the .npy's own dtype
         xyz, idx, n = reference_points(p, seed=seed, dtype=dtype)
         img = reference_image(image)[None]
-        device = self.net.decoder.out_head[0].weight.device  # wherever the caller moved the network
+        device = next(self.net.decoder.parameters()).device  # wherever the caller moved the network
         with self._lock:
             key = (hk, ok, str(device))
             encoded = self._text_cache.get(key)

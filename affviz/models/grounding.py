@@ -1,7 +1,7 @@
 """The network shared by the default models: a slim PointNet++ and PointRefer-style token/point fusion.
 
 ``TokenGrounder`` maps a set of query tokens (question tokens for ``default-text``, ROI tokens of an interaction
-image for ``default-image``) and an object's points to per-point logits, following LASO's PointRefer (MODELS.md):
+image for ``default-image``) and an object's points to per-point logits, following LASO's PointRefer, docs/models.md §6:
 
 - PointNet++ encoder: the reference's three MSG set-abstraction layers (512 / 128 / 64 centres, the same radii) with
   channel widths and neighbour counts scaled by ``width`` / ``nsample`` (the reference is 1.0 / 1.0), built from the
@@ -27,11 +27,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from affviz.models.pointnet2 import (FeaturePropagation, Level, SetAbstractionMsg, StartIndex, _bn_rows, _can_fold,
-                                     _folded, _interpolate, three_nn)
+from affviz.models.pointnet2 import FeaturePropagation, Level, SetAbstractionMsg, StartIndex
 
 __all__ = ["normalise", "SlimPointNet2", "GroupMixBlock", "TokenGrounder", "DEFAULT_CONFIG"]
 
@@ -83,53 +81,6 @@ class SlimPointNet2(nn.Module):
         l3 = Level(*self.sa3(l2.xyz, l2.points, start=s3, generator=generator))
         l3 = Level(l3.xyz, self.top(l3.points.transpose(1, 2)).transpose(1, 2))
         return [l0, l1, l2, l3]
-
-
-def propagate(fp: FeaturePropagation, xyz1: Tensor, xyz2: Tensor, points1: Tensor | None, points2: Tensor,
-              owner: Tensor | None) -> Tensor:
-    """``fp(xyz1, xyz2, points1, points2)`` where the geometry belongs to B objects and ``points2`` to T queries on
-    them (``owner`` (T,) object of each query; None: T == B). The same values as FeaturePropagation.forward on
-    the replicated inputs, but the 3-NN search and the ``points1`` half of the first layer run once per object.
-
-    xyz1 (B, 3, N), xyz2 (B, 3, S), points1 (B, D1, N) | None, points2 (T, D2, S) -> (T, C, N)."""
-    xyz1_l, xyz2_l = xyz1.transpose(1, 2).contiguous(), xyz2.transpose(1, 2).contiguous()
-    p2 = points2.transpose(1, 2)
-    B, N, _ = xyz1_l.shape
-    T, S = p2.shape[0], xyz2_l.shape[1]
-    D1 = 0 if points1 is None else points1.shape[1]
-    if D1 + p2.shape[-1] != fp.in_channel:
-        raise ValueError(f"propagate: {D1} + {p2.shape[-1]} input channels, the layer expects {fp.in_channel}")
-    fold = _can_fold(fp.mlp_bns)
-    convs = list(fp.mlp_convs)
-    if fold:
-        layers = [_folded(c, b) for c, b in zip(convs, fp.mlp_bns)]
-    else:
-        layers = [(c.weight.reshape(c.weight.shape[0], -1), c.bias) for c in convs]
-    w0, b0 = layers[0]
-
-    def per_query(t: Tensor) -> Tensor:
-        return t if owner is None else t.index_select(0, owner)
-
-    q = F.linear(p2, w0[:, D1:])  # (T, S, C1)
-    if S == 1:
-        h = q.expand(T, N, q.shape[-1])
-    else:
-        idx, w = three_nn(xyz1_l, xyz2_l)  # once per object
-        h = _interpolate(q, per_query(idx), per_query(w))
-    if points1 is not None:
-        h = h + per_query(F.linear(points1.transpose(1, 2), w0[:, :D1], b0))
-    elif b0 is not None:
-        h = h + b0
-    h = h.reshape(T * N, -1)
-    if fold:
-        h = h.relu()
-        for w_, b_ in layers[1:]:
-            h = torch.addmm(b_, h, w_.t()).relu_()
-    else:
-        h = F.relu(_bn_rows(fp.mlp_bns[0], h))
-        for (w_, b_), bn in zip(layers[1:], list(fp.mlp_bns)[1:]):
-            h = F.relu(_bn_rows(bn, F.linear(h, w_, b_)))
-    return h.view(T, N, -1).transpose(1, 2)
 
 
 class _Attention(nn.Module):
@@ -201,10 +152,10 @@ class TokenGrounder(nn.Module):
             return self.gpb(tokens, mask, feats.transpose(1, 2)).transpose(1, 2)
 
         top = l3.points if owner is None else l3.points.index_select(0, owner)
-        up = propagate(pts.fp3, l2.xyz, l3.xyz, l2.points, block(top), owner)
-        up = propagate(pts.fp2, l1.xyz, l2.xyz, l1.points, block(up), owner)
+        up = pts.fp3(l2.xyz, l3.xyz, l2.points, block(top), owner)   # T queries on B objects
+        up = pts.fp2(l1.xyz, l2.xyz, l1.points, block(up), owner)
         mid = block(up)  # (T, d, 512)
-        feats = propagate(pts.fp1, l0.xyz, l1.xyz, torch.cat([l0.xyz, l0.points], 1), mid, owner)  # (T, d, N)
+        feats = pts.fp1(l0.xyz, l1.xyz, torch.cat([l0.xyz, l0.points], 1), mid, owner)  # (T, d, N)
         # The decoder's memory is the 512-centre level (4x cheaper than every point, as rich after the block).
         dec = self.decoder(tokens + self.pos1d, mid.transpose(1, 2), tgt_key_padding_mask=~mask)
         dec = self.decoder_norm(dec)
@@ -232,6 +183,21 @@ def checked_xyz(points) -> np.ndarray:
     return p
 
 
+SUBSET = 2048   # how many points a cloud above the maximum is cut to (the reference networks run on exactly this)
+
+
+def resample_index(n: int, *, minimum: int, maximum: int, seed: int = 0) -> np.ndarray | None:
+    """Which of ``n`` points a network runs on: None (all, in stored order) when ``minimum <= n <= maximum``; fewer
+    are tiled to ``minimum`` (``0, 1, …, n-1, 0, 1, …``); more become a seeded subset of :data:`SUBSET` in stored
+    order. :func:`spread_scores` carries the scores back to every point. The default models
+    (:func:`prepare_points`) and the reference ports (``reference.reference_points``) resample by it."""
+    if n < minimum:
+        return np.resize(np.arange(n), minimum)
+    if n > maximum:
+        return np.sort(np.random.default_rng(seed).choice(n, SUBSET, replace=False))
+    return None
+
+
 def prepare_points(points: np.ndarray, *, seed: int = 0) -> tuple[Tensor, np.ndarray | None, int]:
     """Points as stored (N, 3) -> (normalised (1, M, 3) tensor, index of the points used or None, N).
 
@@ -239,11 +205,7 @@ def prepare_points(points: np.ndarray, *, seed: int = 0) -> tuple[Tensor, np.nda
     their nearest used point (:func:`spread_scores`)."""
     p = checked_xyz(points).astype(np.float32, copy=False)
     n = p.shape[0]
-    idx = None
-    if n < MIN_POINTS:
-        idx = np.resize(np.arange(n), MIN_POINTS)
-    elif n > MAX_POINTS:
-        idx = np.sort(np.random.default_rng(seed).choice(n, 2048, replace=False))
+    idx = resample_index(n, minimum=MIN_POINTS, maximum=MAX_POINTS, seed=seed)
     used = p if idx is None else p[idx]
     return normalise(torch.from_numpy(np.array(used, dtype=np.float32))[None]), idx, n
 

@@ -264,7 +264,7 @@ def reference_image(image) -> Tensor:
     rgb = as_rgb(image)
     im = Image.fromarray(rgb)
     if im.size != (IMAGE_SIZE, IMAGE_SIZE):
-        im = im.resize((IMAGE_SIZE, IMAGE_SIZE), Image.BICUBIC)
+        im = im.resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BICUBIC)
     x = torch.from_numpy(np.array(im, dtype=np.uint8)).permute(2, 0, 1).float().div(255)
     return x.sub_(_MEAN.view(3, 1, 1)).div_(_STD.view(3, 1, 1))
 
@@ -329,7 +329,9 @@ class IAGNetModel:
         self.name = name
         self.net = net.eval().requires_grad_(False)
         self.checkpoint = Path(checkpoint) if checkpoint is not None else None
-        n_aff = net.decoder.cls_head[3].out_features
+        cls_out = net.decoder.cls_head[3]
+        assert isinstance(cls_out, nn.Linear)
+        n_aff = cls_out.out_features
         self.affordances = [canonical(a) or a for a in PIAD_AFFORDANCES] if n_aff == len(PIAD_AFFORDANCES) else \
             [f"class {i}" for i in range(n_aff)]
         self._lock = threading.Lock()  # one forward at a time

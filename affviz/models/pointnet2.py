@@ -34,7 +34,8 @@ batch statistics) takes a dense path whose statistics equal the reference's.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple, Union
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -53,7 +54,7 @@ _CHUNK_ROWS = 8192
 _RAGGED_BELOW = 0.95
 
 # A start index for farthest point sampling: an int for every cloud, a LongTensor (B,), or None (draw it).
-StartIndex = Union[int, Tensor, None]
+StartIndex = int | Tensor | None
 
 
 # --------------------------------------------------------------------------------------------------------------- ops
@@ -161,7 +162,8 @@ def farthest_point_sample(xyz: Tensor, npoint: int, *, start: StartIndex = None,
     return _fps_torch(xyz, npoint, start)
 
 
-class _Neighbours(NamedTuple):
+@dataclass(frozen=True)
+class _Neighbours:
     """Ball-query result. ``idx`` (B, S, K) padded as the reference, or ``None`` when only the ragged form was built:
     ``centre`` / ``point`` (M,) list the distinct neighbours centre by centre (flat centre index b * S + s, point
     index within its cloud), ascending; ``count`` (B, S) = min(points in the ball, K)."""
@@ -198,7 +200,9 @@ def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Ten
     Indices of the points within ``radius`` (by square distance) in ascending order, the first ``nsample``, padded
     with the first of them.
     """
-    return _ball_query_sqdist(square_distance(new_xyz, xyz), radius, nsample).idx
+    idx = _ball_query_sqdist(square_distance(new_xyz, xyz), radius, nsample).idx
+    assert idx is not None  # without ragged_below the padded form is built
+    return idx
 
 
 def three_nn(xyz1: Tensor, xyz2: Tensor) -> tuple[Tensor, Tensor]:
@@ -235,10 +239,18 @@ def three_nn_interpolate(xyz1: Tensor, xyz2: Tensor, points2: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------------------------------------- modules
+def _linear(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
+    """Weight (out, in) and bias of a 1x1 convolution, the linear layer it is on channel-last rows."""
+    assert isinstance(conv, (nn.Conv1d, nn.Conv2d))  # the layers of a ModuleList are typed as any Module
+    return conv.weight.reshape(conv.weight.shape[0], -1), conv.bias
+
+
 def _folded(conv: nn.Module, bn: nn.Module) -> tuple[Tensor, Tensor]:
     """Weight (out, in) and bias of conv 1x1 followed by BatchNorm in eval mode."""
-    w = conv.weight.reshape(conv.weight.shape[0], -1)
-    b = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    assert isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d))
+    assert bn.running_mean is not None and bn.running_var is not None  # checked by _can_fold
+    w, bias = _linear(conv)
+    b = bias if bias is not None else torch.zeros_like(bn.running_mean)
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps) if bn.affine else torch.rsqrt(bn.running_var + bn.eps)
     shift = (b - bn.running_mean) * scale
     if bn.affine:
@@ -282,10 +294,11 @@ class SetAbstractionMsg(nn.Module):
                 c = out
             self.conv_blocks.append(convs)
             self.bn_blocks.append(bns)
+        self._out_channels = sum(mlp[-1] for mlp in mlps)
 
     @property
     def out_channels(self) -> int:
-        return sum(block[-1].out_channels for block in self.conv_blocks)
+        return self._out_channels
 
     def forward(self, xyz: Tensor, points: Tensor | None, *, start: StartIndex = None,
                 generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
@@ -322,12 +335,12 @@ class SetAbstractionMsg(nn.Module):
 
     def _branch_train(self, feats, new_xyz, idx, convs, bns):
         B, S, K = idx.shape
-        w0 = convs[0].weight.reshape(convs[0].weight.shape[0], -1)
-        proj, centre = self._first_layer(feats, new_xyz, w0, convs[0].bias)
+        w0, b0 = _linear(convs[0])
+        proj, centre = self._first_layer(feats, new_xyz, w0, b0)
         h = (index_points(proj, idx) - centre.unsqueeze(2)).reshape(B * S * K, -1)
         h = F.relu(_bn_rows(bns[0], h))
         for conv, bn in zip(list(convs)[1:], list(bns)[1:]):
-            h = F.relu(_bn_rows(bn, F.linear(h, conv.weight.reshape(conv.weight.shape[0], -1), conv.bias)))
+            h = F.relu(_bn_rows(bn, F.linear(h, *_linear(conv))))
         return h.view(B, S, K, -1).amax(2)
 
     def _branch_eval(self, feats, new_xyz, nb: _Neighbours, K: int, convs, bns):
@@ -350,6 +363,7 @@ class SetAbstractionMsg(nn.Module):
 
         outs = []
         if nb.idx is None:
+            assert nb.point is not None and nb.centre is not None  # the ragged form
             # Only the distinct neighbours: the reference pads with copies of the first, which cannot change the max.
             # After the last ReLU every value is >= 0, so a zero-initialised max is exact.
             count = nb.count.reshape(rows)
@@ -392,44 +406,55 @@ class FeaturePropagation(nn.Module):
             self.mlp_bns.append(nn.BatchNorm1d(out))
             c = out
 
-    def forward(self, xyz1: Tensor, xyz2: Tensor, points1: Tensor | None, points2: Tensor) -> Tensor:
-        """xyz1 (B, 3, N), xyz2 (B, 3, S), points1 (B, D1, N) | None, points2 (B, D2, S) -> (B, mlp[-1], N)."""
+    def forward(self, xyz1: Tensor, xyz2: Tensor, points1: Tensor | None, points2: Tensor,
+                owner: Tensor | None = None) -> Tensor:
+        """xyz1 (B, 3, N), xyz2 (B, 3, S), points1 (B, D1, N) | None, points2 (T, D2, S) -> (T, mlp[-1], N).
+
+        ``owner`` (T,): the object (0 … B-1) each row of ``points2`` belongs to — T queries on B objects (the
+        default models' fusion) share the 3-NN search and the ``points1`` half of the first layer, with the values
+        of the call on the replicated inputs; None (the reference's call): T == B, row t on object t."""
         xyz1_l, xyz2_l = xyz1.transpose(1, 2).contiguous(), xyz2.transpose(1, 2).contiguous()
         p2 = points2.transpose(1, 2)
-        B, N, _ = xyz1_l.shape
-        S = xyz2_l.shape[1]
+        _, N, _ = xyz1_l.shape
+        T, S = p2.shape[0], xyz2_l.shape[1]
         D1 = 0 if points1 is None else points1.shape[1]
         if D1 + p2.shape[-1] != self.in_channel:
             raise ValueError(f"FeaturePropagation: {D1} + {p2.shape[-1]} input channels, the layer expects "
                              f"{self.in_channel}")
+
+        def per_query(t: Tensor) -> Tensor:   # an object's tensor for each of its queries
+            return t if owner is None else t.index_select(0, owner)
+
         fold = _can_fold(self.mlp_bns)
         convs = list(self.mlp_convs)
+        layers: list[tuple[Tensor, Tensor | None]]
         if fold:
             layers = [_folded(c, b) for c, b in zip(convs, self.mlp_bns)]
         else:
-            layers = [(c.weight.reshape(c.weight.shape[0], -1), c.bias) for c in convs]
+            layers = [_linear(c) for c in convs]
         w0, b0 = layers[0]
         # First layer W [p1; interp(p2)] = W1 p1 + interp(W2 p2): project the S coarse points, then interpolate.
-        q = F.linear(p2, w0[:, D1:])  # (B, S, C1)
+        q = F.linear(p2, w0[:, D1:])  # (T, S, C1)
         if S == 1:
-            h = q.expand(B, N, q.shape[-1])
+            h = q.expand(T, N, q.shape[-1])
         else:
-            idx, w = three_nn(xyz1_l, xyz2_l)
-            h = _interpolate(q, idx, w)
+            idx, w = three_nn(xyz1_l, xyz2_l)  # once per object
+            h = _interpolate(q, per_query(idx), per_query(w))
         if points1 is not None:
-            h = F.linear(points1.transpose(1, 2), w0[:, :D1], b0).add_(h)
+            h = per_query(F.linear(points1.transpose(1, 2), w0[:, :D1], b0)).add_(h)
         elif b0 is not None:
             h = h + b0
-        h = h.reshape(B * N, -1)
+        h = h.reshape(T * N, -1)
         if fold:
             h.relu_()
             for w, b in layers[1:]:
+                assert b is not None  # a folded layer always has a bias
                 h = torch.addmm(b, h, w.t()).relu_()
         else:
             h = F.relu(_bn_rows(self.mlp_bns[0], h))
             for (w, b), bn in zip(layers[1:], list(self.mlp_bns)[1:]):
                 h = F.relu(_bn_rows(bn, F.linear(h, w, b)))
-        return h.view(B, N, -1).transpose(1, 2)
+        return h.view(T, N, -1).transpose(1, 2)
 
 
 class Level(NamedTuple):

@@ -52,6 +52,7 @@ import math
 import threading
 from collections import OrderedDict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -63,6 +64,9 @@ from affviz.models.grounding import spread_scores
 from affviz.models.pointnet2 import FeaturePropagation, PointNet2Encoder, StartIndex
 from affviz.models.reference import fps_generator, reference_points
 from affviz.models.registry import ModelError, register_model
+
+if TYPE_CHECKING:
+    from transformers import PreTrainedModel
 
 __all__ = ["PointRefer", "PointReferModel", "create"]
 
@@ -235,7 +239,7 @@ class PointRefer(nn.Module):
     ``text_encoder`` is a ``transformers`` ``RobertaModel`` (its ``config.hidden_size`` sizes ``text_resizer``).
     """
 
-    def __init__(self, text_encoder: nn.Module, *, emb_dim: int = 512, num_heads: int = 4, n_groups: int = 40,
+    def __init__(self, text_encoder: PreTrainedModel, *, emb_dim: int = 512, num_heads: int = 4, n_groups: int = 40,
                  N_p: int = 64, normal_channel: bool = False):
         super().__init__()
         self.emb_dim, self.num_heads, self.n_groups = emb_dim, num_heads, n_groups

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from affviz.core.arrays import read_npy, read_npz_member, unit_range_problem
+from affviz.core.arrays import read_npy, read_npz_member
 from affviz.core.errors import AffvizError, FormatError
+from affviz.models.base import check_scores
 from affviz.store.atomic import replace_file
 
 MANIFEST = "affviz-predictions.json"
@@ -110,11 +111,11 @@ class PredictionFolder:
                    else read_npy(where, expect=expect))
         except FormatError as exc:
             raise AffvizError(exc.problem, file=where, entry=task_id, fix=exc.fix) from None
-        arr = arr.reshape(-1)   # (N, 1) as the reference models output, or (1, N)
-        why = _scores_problem(arr)
-        if why:
-            raise AffvizError(f"holds {why}", file=where, entry=task_id, fix="save scores in [0, 1], one per point")
-        return arr.astype(np.float32)
+        try:   # (N, 1) as the reference models output, or (1, N): the rule of a model's scores
+            return check_scores(arr, arr.size, who="holds", file=where, entry=task_id)
+        except AffvizError as exc:
+            raise AffvizError(exc.problem, file=where, entry=task_id, fix="save scores in [0, 1], one per point") \
+                from None
 
     def predict(self, points: np.ndarray, *, task: str | None = None, seed: int = 0, **_query) -> np.ndarray:
         if task is None:
@@ -128,14 +129,6 @@ class PredictionFolder:
                               file=self.root / NPZ if self._npz is not None else task_file(self.root, task),
                               entry=task)
         return arr
-
-
-def _scores_problem(arr: np.ndarray) -> str | None:
-    """Why an array (N,) is not per-point scores (not real numbers, NaN / inf, outside [0, 1]), or None."""
-    if arr.dtype.kind not in "fiub":
-        return f"{arr.dtype} values; a prediction is real numbers in [0, 1]"
-    why = unit_range_problem(arr)
-    return f"scores that are not in [0, 1]: {why}" if why else None
 
 
 def write_prediction(root: Path, task_id: str, values: np.ndarray) -> None:

@@ -10,16 +10,20 @@
 """
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from affviz.core.errors import AffvizError
-from affviz.models.grounding import checked_xyz
+from affviz.models.grounding import SUBSET, checked_xyz, resample_index
+
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 __all__ = ["N_POINTS", "pc_normalize", "reference_points", "fps_generator", "randomise_batchnorm", "build_random"]
 
-N_POINTS = 2048
+N_POINTS = SUBSET   # the reference loaders feed exactly 2048 points
 
 
 def pc_normalize(points: np.ndarray) -> np.ndarray:
@@ -40,11 +44,7 @@ def reference_points(points, *, seed: int = 0, dtype=np.float64) -> tuple[Tensor
     its txt is parsed into float64; GREAT and PointRefer: the stored array's dtype)."""
     p = checked_xyz(points)
     n = p.shape[0]
-    idx = None
-    if n < N_POINTS:
-        idx = np.resize(np.arange(n), N_POINTS)
-    elif n > N_POINTS:
-        idx = np.sort(np.random.default_rng(seed).choice(n, N_POINTS, replace=False))
+    idx = resample_index(n, minimum=N_POINTS, maximum=N_POINTS, seed=seed)
     used = (p if idx is None else p[idx]).astype(dtype, copy=True)
     xyz = torch.from_numpy(np.ascontiguousarray(pc_normalize(used).T)).float()
     return xyz.unsqueeze(0), idx, n
@@ -60,6 +60,7 @@ def randomise_batchnorm(module: nn.Module, generator: torch.Generator) -> None:
         for m in module.modules():
             if isinstance(m, nn.modules.batchnorm._BatchNorm):
                 n = m.num_features
+                assert m.running_mean is not None and m.running_var is not None  # track_running_stats
                 m.running_mean.copy_(torch.rand(n, generator=generator) * 0.2 - 0.1)
                 m.running_var.copy_(torch.rand(n, generator=generator) * 0.5 + 0.75)
                 if m.affine:
@@ -67,7 +68,7 @@ def randomise_batchnorm(module: nn.Module, generator: torch.Generator) -> None:
                     m.bias.copy_(torch.rand(n, generator=generator) * 0.2 - 0.1)
 
 
-def build_random(cls, seed: int = 0, **kwargs) -> nn.Module:
+def build_random(cls: type[ModuleT], seed: int = 0, **kwargs) -> ModuleT:
     """``cls(**kwargs)`` with weights drawn from ``seed`` (the global RNG state is left as it was), eval mode."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)

@@ -7,9 +7,11 @@ takes what the command line's ``--model`` takes: any of those, ``NAME=CHECKPOINT
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 
@@ -80,27 +82,87 @@ def create_model(spec: str, **kwargs) -> GroundingModel:
     return model
 
 
-def open_model(spec: str, **kwargs) -> GroundingModel:
-    """A model from a command-line spec: ``NAME``, ``NAME=CHECKPOINT``, ``module:factory`` or a prediction folder.
+@dataclass(frozen=True)
+class ModelSpec:
+    """What ``--model`` (and the page's *Add a model*) names, parsed once by :meth:`parse`.
 
-    The model's ``name`` becomes its label in tables and panes: the name, ``NAME[checkpoint stem]`` when a
-    checkpoint is given, or the folder's name.
+    ``name``: a registered name, an entry point or ``module:factory``; ``checkpoint``: the path after ``=`` (None
+    without one); ``predictions``: a folder of saved predictions (then ``name`` is its path). ``label`` is how tables
+    and panes name the model: the name, ``NAME[checkpoint stem]``, or the folder's name.
     """
-    from affviz.models.predictions import PredictionFolder, is_prediction_folder
 
-    _load_builtins()
-    if spec not in _FACTORIES and is_prediction_folder(spec):
-        return PredictionFolder(spec)
-    name, sep, checkpoint = spec.partition("=")
-    if sep:
-        kwargs["checkpoint"] = Path(checkpoint)
-    model = create_model(name, **kwargs)
-    if sep:
+    name: str
+    checkpoint: Path | None = None
+    predictions: Path | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> ModelSpec:
+        """``NAME``, ``NAME=CHECKPOINT``, ``module:factory[=CHECKPOINT]`` or a prediction folder's path (a registered
+        name wins over a folder of that name; a folder wins over ``=`` in its path). ModelError for an empty spec."""
+        from affviz.models.predictions import is_prediction_folder
+
+        text = str(text)
+        if not text.strip():
+            raise ModelError("an empty model spec", fix="give NAME, NAME=CHECKPOINT, module:factory or a folder of "
+                                                       "saved predictions")
+        _load_builtins()
+        if text not in _FACTORIES and is_prediction_folder(text):
+            return cls(name=text, predictions=Path(text))
+        name, sep, checkpoint = text.partition("=")
+        if sep and not checkpoint:
+            raise ModelError(f"{text!r} names no checkpoint after '='", fix=f"give {name}=PATH/TO/checkpoint.pt")
+        return cls(name=name, checkpoint=Path(checkpoint) if sep else None)
+
+    @property
+    def label(self) -> str:
+        if self.predictions is not None:
+            return self.predictions.name
+        return f"{self.name}[{self.checkpoint.stem}]" if self.checkpoint is not None else self.name
+
+
+def _factory_takes(name: str, option: str) -> bool:
+    """Whether the factory of ``name`` names ``option`` among its parameters (not just ``**kwargs``)."""
+    factory = _FACTORIES.get(name)
+    if factory is None:
+        return False
+    try:
+        return option in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def open_model(spec: str | ModelSpec, *, text_encoder: str | os.PathLike | None = None,
+               **kwargs) -> GroundingModel:
+    """A model from a command-line spec (:class:`ModelSpec`): ``NAME``, ``NAME=CHECKPOINT``, ``module:factory`` or
+    a prediction folder. ``text_encoder`` (``--text-encoder``: the RoBERTa folder) goes to the factories that take
+    one (the PointRefer and GREAT ports) and is ignored by the others, so one option serves a mixed ``--model``
+    list. The model's ``name`` becomes its label in tables and panes (``ModelSpec.label``)."""
+    from affviz.models.predictions import PredictionFolder
+
+    parsed = spec if isinstance(spec, ModelSpec) else ModelSpec.parse(spec)
+    if parsed.predictions is not None:
+        return PredictionFolder(parsed.predictions)
+    if parsed.checkpoint is not None:
+        kwargs["checkpoint"] = parsed.checkpoint
+    if text_encoder is not None and _factory_takes(parsed.name, "text_encoder"):
+        kwargs.setdefault("text_encoder", Path(text_encoder))
+    model = create_model(parsed.name, **kwargs)
+    if parsed.checkpoint is not None:
         try:
-            model.name = f"{model.name}[{Path(checkpoint).stem}]"
+            model.name = parsed.label
         except AttributeError:
             pass
     return model
+
+
+def unique_label(name: str, taken) -> str:
+    """``name``, or ``name#2``, ``name#3`` … — the first not in ``taken``: how a second model of the same name is
+    labelled in tables and panes (two ``--model pointrefer=...`` with the same checkpoint stem, say)."""
+    label, k = name, 1
+    while label in taken:
+        k += 1
+        label = f"{name}#{k}"
+    return label
 
 
 def describe_models() -> list[tuple[str, str]]:

@@ -66,12 +66,12 @@ def load_roberta(folder: str | Path):
         raise ModelError("the 'transformers' package is not installed", fix="pip install transformers") from exc
     try:
         config = RobertaConfig.from_pretrained(str(folder), local_files_only=True)
-    except Exception as exc:  # noqa: BLE001 - transformers raises OSError/ValueError/JSONDecodeError
+    except Exception as exc:  # transformers raises OSError/ValueError/JSONDecodeError
         raise ModelError(f"config.json is not a readable RoBERTa config ({exc})", file=folder / "config.json",
                          fix="use the config.json of a 'roberta-base' download") from exc
     try:
         tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise ModelError(f"the tokenizer files cannot be loaded ({exc})", file=folder,
                          fix="use vocab.json + merges.txt (or tokenizer.json) of a 'roberta-base' download") from exc
     return RobertaModel(config), tokenizer

@@ -72,8 +72,8 @@ def _axis_weights(start: Tensor, bin_size: Tensor, grid: Tensor, pooled: int, le
     return out
 
 
-def roi_align(input: Tensor, boxes, output_size, spatial_scale: float = 1.0, sampling_ratio: int = -1,
-              aligned: bool = False) -> Tensor:
+def roi_align(input: Tensor, boxes, output_size,  # noqa: A002 - torchvision's signature
+              spatial_scale: float = 1.0, sampling_ratio: int = -1, aligned: bool = False) -> Tensor:
     """``torchvision.ops.roi_align`` in pure torch: input (N, C, H, W), boxes (K, 5) or a list of (L_i, 4) ->
     (K, C, ph, pw). ``output_size`` is an int or (ph, pw); see the module docstring for the exact rules."""
     if input.dim() != 4:

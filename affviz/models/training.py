@@ -2,7 +2,7 @@
 
 Shared here: the task set of a dataset split (one entry per object, with every affordance it has a point >= 0.5
 for and a query source for), the point augmentations (rotation about the up axis z, anisotropic scale, jitter,
-partial views), the loss (focal BCE, gamma 2 and alpha 0.25, + two-sided soft dice, as PointRefer / MODELS.md), the
+partial views), the loss (focal BCE, gamma 2 and alpha 0.25, + two-sided soft dice, as in docs/models.md §6), the
 loop (AdamW, warm-up + cosine schedule, tqdm progress bar), the checkpoint (``{'model': state_dict, 'config':
 {...}, 'epoch': int, 'meta': {...}}``, written atomically) and the model card with the test-split figures.
 
@@ -22,7 +22,6 @@ import json
 import math
 import os
 import platform
-import re
 import shlex
 import sys
 import time
@@ -35,9 +34,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from affviz.core.errors import AffvizError
+from affviz.core.errors import AffvizError, FormatError
+from affviz.core.metrics import PRINTED, format_metric
+from affviz.models.checkpoints import load_torch_file
 from affviz.models.grounding import normalise
 from affviz.paths import DEMO_DATASET, MODEL_WEIGHTS
+from affviz.store.atomic import replace_file
 
 __all__ = ["TrainObject", "load_objects", "augment", "focal_dice_loss", "train", "main", "RECIPES",
            "save_checkpoint", "load_checkpoint"]
@@ -137,14 +139,12 @@ def focal_dice_loss(logits: Tensor, target: Tensor, *, gamma: float = 2.0, alpha
 
 # ------------------------------------------------------------------------------------------------ checkpoints
 def save_checkpoint(path: Path, net: torch.nn.Module, config: dict, epoch: int, meta: dict) -> None:
-    """``{'model': state_dict, 'config', 'epoch', 'meta'}`` written to a temp file, then moved into place."""
+    """``{'model': state_dict, 'config', 'epoch', 'meta'}``, replaced atomically (``store.atomic``: a crash leaves
+    the old file or the new one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-    torch.save({"model": state, "config": dict(config), "epoch": int(epoch), "meta": meta}, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    replace_file(path, lambda f: torch.save({"model": state, "config": dict(config), "epoch": int(epoch),
+                                             "meta": meta}, f))
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -154,9 +154,9 @@ def load_checkpoint(path: Path) -> dict:
         raise AffvizError("the model weights are missing", file=path,
                           fix="reinstall affviz, or retrain them with 'affviz train NAME'")
     try:
-        ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - a torn or foreign file can raise many things
-        raise AffvizError(f"cannot read the checkpoint ({exc})", file=path,
+        ckpt = load_torch_file(path, allow_pickles=False)
+    except FormatError as exc:
+        raise AffvizError(f"cannot read the checkpoint: {exc.problem}", file=path,
                           fix="retrain it with 'affviz train NAME'") from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise AffvizError("not an affviz default-model checkpoint (no 'model' / 'config')", file=path)
@@ -184,12 +184,9 @@ def load_resume_snapshot(path: Path) -> dict:
     path = Path(path)
     fix = "delete it to train from the start (a new one is written as training goes)"
     try:
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - a planted, torn or foreign file can raise many things
-        blocked = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        why = (f"it holds a pickled Python object ({blocked.group(1)}) beyond tensors and plain data, which affviz "
-               "never unpickles" if blocked else f"it is not a readable snapshot ({type(exc).__name__})")
-        raise AffvizError(f"refusing the resume snapshot: {why}", file=path, fix=fix) from None
+        state = load_torch_file(path, allow_pickles=False)   # a planted file is refused, never run
+    except FormatError as exc:
+        raise AffvizError(f"refusing the resume snapshot: {exc.problem}", file=path, fix=fix) from None
     if not isinstance(state, dict):
         raise AffvizError(f"refusing the resume snapshot: it holds a {type(state).__name__}, not a snapshot",
                           file=path, fix=fix)
@@ -294,13 +291,12 @@ def train(name: str, *, dataset: str | os.PathLike | object = DEMO_DATASET, out:
         while step < total:
             if resume and epoch and epoch % SNAPSHOT_EVERY == 0 and step > 0:
                 out.mkdir(parents=True, exist_ok=True)
-                tmp = snapshot.with_name(snapshot.name + ".tmp")
-                torch.save({"run": run_key, "model": net.state_dict(), "optimizer": opt.state_dict(),
-                            "step": step, "epoch": epoch, "ema": ema, "losses": losses,
-                            "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
-                            "numpy_rng": rng.bit_generator.state,
-                            "generator": gen.get_state(), "torch_rng": torch.get_rng_state()}, tmp)
-                os.replace(tmp, snapshot)
+                state = {"run": run_key, "model": net.state_dict(), "optimizer": opt.state_dict(),
+                         "step": step, "epoch": epoch, "ema": ema, "losses": losses,
+                         "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+                         "numpy_rng": rng.bit_generator.state,
+                         "generator": gen.get_state(), "torch_rng": torch.get_rng_state()}
+                replace_file(snapshot, lambda f, state=state: torch.save(state, f))  # type: ignore[misc]  # mypy#15459
             order = rng.permutation(len(objects))
             for b0 in range(0, len(order), batch):
                 if step >= total:
@@ -348,7 +344,8 @@ def train(name: str, *, dataset: str | os.PathLike | object = DEMO_DATASET, out:
         meta = {"dataset": str(getattr(ds, "root", dataset)), "split": "train", "objects": len(objects),
                 "tasks": sum(len(o.affordances) for o in objects), "epochs": epoch, "steps": step, "seed": seed,
                 "batch": batch, "lr": lr, "seconds": round(seconds, 1),
-                "prep_seconds": round(prep_seconds, 1), "cpu_seconds": round(cpu_seconds, 1), "final_loss": round(float(ema or 0), 4),
+                "prep_seconds": round(prep_seconds, 1), "cpu_seconds": round(cpu_seconds, 1),
+                "final_loss": round(float(ema or 0), 4),
                 "threads": torch.get_num_threads(), "machine": platform.machine(), "torch": str(torch.__version__),
                 "augment": dict(recipe.augment_options),
                 **recipe.meta()}
@@ -429,21 +426,21 @@ def write_card(name: str, path: Path, *, meta: dict, metrics: dict | None, comma
     cmd = command or f"affviz train {name} --dataset {meta['dataset']} --epochs {meta['epochs']} --seed {meta['seed']}"
     lines = [f"# {name}", "", description.strip(), "",
              "## Data", "",
-             f"- Dataset: `{meta['dataset']}`, split `train`: {meta['objects']} objects, {meta['tasks']} (object, "
-             "affordance) tasks; evaluated on the held-out instances of split `test`.",
+             (f"- Dataset: `{meta['dataset']}`, split `train`: {meta['objects']} objects, {meta['tasks']} (object, "
+              "affordance) tasks; evaluated on the held-out instances of split `test`."),
              *[f"- {line}" for line in meta.get("data_notes", [])],
              "- Augmentation: " + _describe_augment(meta.get("augment", {}))
              + (" " + meta["augment_notes"] if meta.get("augment_notes") else ""),
              "",
              "## Training", "",
              f"- Command: `{cmd}`",
-             f"- {meta['epochs']} epochs ({meta['steps']} steps, {meta['batch']} objects per step, every "
-             f"affordance of an object in the same step), AdamW lr {meta['lr']:g} (warm-up, cosine), weight decay "
-             f"1e-4, gradient clip 1.0, seed {meta['seed']}; loss {FOCAL_WEIGHT:g} x focal BCE (gamma 2, alpha "
-             "0.25) + two-sided soft dice" + (" + " + meta["aux_loss"] if meta.get("aux_loss") else "") + ".",
-             f"- Took {meta['seconds'] / 60:.1f} min wall, {meta.get('cpu_seconds', 0) / 60:.1f} min CPU (+ "
-             f"{meta.get('prep_seconds', 0):.0f} s of encoder features) on {meta['threads']} CPU threads ({meta['machine']}, torch "
-             f"{meta['torch']}); final loss (EMA) {meta['final_loss']}.",
+             (f"- {meta['epochs']} epochs ({meta['steps']} steps, {meta['batch']} objects per step, every "
+              f"affordance of an object in the same step), AdamW lr {meta['lr']:g} (warm-up, cosine), weight decay "
+              f"1e-4, gradient clip 1.0, seed {meta['seed']}; loss {FOCAL_WEIGHT:g} x focal BCE (gamma 2, alpha "
+              "0.25) + two-sided soft dice") + (" + " + meta["aux_loss"] if meta.get("aux_loss") else "") + ".",
+             (f"- Took {meta['seconds'] / 60:.1f} min wall, {meta.get('cpu_seconds', 0) / 60:.1f} min CPU (+ "
+              f"{meta.get('prep_seconds', 0):.0f} s of encoder features) on {meta['threads']} CPU threads "
+              f"({meta['machine']}, torch {meta['torch']}); final loss (EMA) {meta['final_loss']}."),
              f"- Config: `{json.dumps(config, sort_keys=True)}`",
              ""]
     if metrics:
@@ -453,9 +450,9 @@ def write_card(name: str, path: Path, *, meta: dict, metrics: dict | None, comma
         lines += [""] + _table(tables["affordance"], "affordance")
         lines += [""] + _table(tables["object_class"], "class")
         if metrics.get("latency_ms_p50_cached_query"):
-            lines += ["", f"Latency of `predict` on the machine that trained it (2048 points, query features "
-                          f"cached): p50 {metrics['latency_ms_p50_cached_query']:.1f} ms; see `affviz bench "
-                          "models` for the full figures (new questions, images, load time)."]
+            lines += ["", (f"Latency of `predict` on the machine that trained it (2048 points, query features "
+                           f"cached): p50 {metrics['latency_ms_p50_cached_query']:.1f} ms; see `affviz bench "
+                           "models` for the full figures (new questions, images, load time).")]
         lines.append("")
     path.write_text("\n".join(lines), encoding="utf-8")
 
@@ -494,7 +491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"wrote {result['checkpoint']} ({result['steps']} steps, {result['seconds'] / 60:.1f} min)")
     if result["metrics"]:
         o = result["metrics"]["tables"]["overall"]
-        print(f"test: AUC {o['auc'] * 100:.2f}  aIoU {o['aiou'] * 100:.2f}  SIM {o['sim']:.3f}  MAE {o['mae']:.3f}")
+        print("test: " + "  ".join(f"{name} {format_metric(key, o[key], missing='nan')}"
+                                   for key, (name, _, _) in PRINTED.items()))
     return 0
 
 

@@ -9,8 +9,9 @@ import contextlib
 import fcntl
 import os
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterator
+from typing import BinaryIO
 
 from affviz.core.errors import ReadOnlyError
 from affviz.store.atomic import _write_error, backup_once, remove_stale_temps, remove_stale_temps_below, replace_file
@@ -71,7 +72,8 @@ class Store:
         if self.journal_error is not None:
             err = self.journal_error
             raise ReadOnlyError(err.problem, file=err.file, fix=err.fix)
-        if self.journal is not None and self._journal.read_only:
+        journal = self.journal
+        if journal is not None and journal.read_only:
             raise ReadOnlyError("read-only: the dataset folder cannot be written", file=self.meta,
                                 fix="make it writable, or copy the dataset to a writable place")
         if self._journal is None:
@@ -144,7 +146,7 @@ class Store:
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
-    def replace(self, path: Path, write: Callable[[BinaryIO], None]) -> None:
+    def replace(self, path: Path, write: Callable[[BinaryIO], object]) -> None:
         """Atomically replace a dataset file, keeping a one-time backup of its original. Call under ``write_lock``."""
         path = Path(path)
         self.check_target(path)

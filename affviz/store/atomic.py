@@ -5,8 +5,9 @@ import errno
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO
 
 from affviz.core.errors import ReadOnlyError, WriteError
 
@@ -30,7 +31,7 @@ def _write_error(exc: OSError, path: Path, what: str) -> WriteError | ReadOnlyEr
     return WriteError(f"cannot {what}: {exc.strerror or exc}", file=path)
 
 
-def replace_file(path: Path, write: Callable[[BinaryIO], None]) -> None:
+def replace_file(path: Path, write: Callable[[BinaryIO], object]) -> None:  # what write returns is not used
     """Replace ``path`` with what ``write(file)`` writes, atomically.
 
     Writes a temp file in the same folder, fsyncs it, ``os.replace``s it over ``path`` and fsyncs the folder, so a

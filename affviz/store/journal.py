@@ -126,10 +126,17 @@ def _pack(values: np.ndarray | None) -> bytes | None:
 def _unpack(blob: bytes | None) -> np.ndarray | None:
     if blob is None:
         return None
+    return _unpack_after(blob)
+
+
+def _unpack_after(blob: bytes) -> np.ndarray:
+    """The ``after`` column (NOT NULL: every edit has values after it)."""
     return np.frombuffer(zlib.decompress(blob), dtype="<f4").copy()
 
 
 _COLUMNS = "id, time, author, note, tool, sample_id, affordance, num_points, status, reverts"
+# One row of _COLUMNS, in the order of Edit's fields.
+_EditRow = tuple[int, float, "str | None", "str | None", "str | None", str, str, int, str, "int | None"]
 
 
 class Journal:
@@ -187,7 +194,7 @@ class Journal:
         return db
 
     @classmethod
-    def existing(cls, folder: Path) -> "Journal | None":
+    def existing(cls, folder: Path) -> Journal | None:
         """The journal in ``folder`` if there is one; opened read-only where the folder cannot be written."""
         path = Path(folder) / cls.FILE
         if not path.exists():
@@ -252,6 +259,7 @@ class Journal:
                     (now, author, note, tool, sample_id, affordance, int(after.shape[0]), _pack(before),
                      _pack(after), status, reverts), write=True)
                 edit_id = cur.lastrowid
+                assert edit_id is not None  # set by every INSERT
                 self._run("COMMIT", write=True)
             except BaseException:
                 if self._db.in_transaction:
@@ -291,7 +299,7 @@ class Journal:
             rows = self._run("SELECT e.affordance, e.id, e.after FROM edits e JOIN (SELECT affordance, MAX(id) AS m"
                              " FROM edits WHERE sample_id = ? AND status != ? GROUP BY affordance) n ON e.id = n.m",
                              (sample_id, DROPPED)).fetchall()
-        return {aff: (i, _unpack(blob)) for aff, i, blob in rows if affordances is None or aff in affordances}
+        return {aff: (i, _unpack_after(blob)) for aff, i, blob in rows if affordances is None or aff in affordances}
 
     def written_since(self, since: int) -> bool:
         """True when some edit newer than ``since`` was written into the dataset files (by any process)."""
@@ -308,7 +316,8 @@ class Journal:
         return {(s, a) for s, a in rows}
 
     def edits(self, sample_id: str | None = None, *, status: str | None = None, since: int = 0) -> list[Edit]:
-        sql, args = f"SELECT {_COLUMNS} FROM edits", []
+        sql = f"SELECT {_COLUMNS} FROM edits"
+        args: list[object] = []
         conds = []
         if since:
             conds.append("id > ?")
@@ -328,8 +337,8 @@ class Journal:
     def channel_edits(self, sample_id: str, affordance: str) -> list[Edit]:
         """Every edit of one channel, oldest first, each with its per-channel ``version`` (1, 2, 3 ...)."""
         with self._lock:
-            rows = self._run(f"SELECT {_COLUMNS} FROM edits WHERE sample_id = ? AND affordance = ? ORDER BY id",
-                             (sample_id, affordance)).fetchall()
+            rows: list[_EditRow] = self._run(f"SELECT {_COLUMNS} FROM edits WHERE sample_id = ? AND affordance = ?"
+                                             " ORDER BY id", (sample_id, affordance)).fetchall()
         return [Edit(*r, version=k) for k, r in enumerate(rows, start=1)]
 
     def version_of(self, edit_id: int) -> int:
@@ -362,7 +371,7 @@ class Journal:
             row = self._run("SELECT before, after FROM edits WHERE id = ?", (edit_id,)).fetchone()
         if row is None:
             raise KeyError(edit_id)
-        return _unpack(row[0]), _unpack(row[1])
+        return _unpack(row[0]), _unpack_after(row[1])
 
     def pending(self, *, upto: int | None = None) -> dict[tuple[str, str], tuple[list[int], np.ndarray]]:
         """Every (sample, affordance) with edits not yet in the dataset files (of ids <= ``upto``): the pending ids
@@ -379,7 +388,7 @@ class Journal:
                 blob = self._run("SELECT after FROM edits WHERE id = (SELECT MAX(id) FROM edits WHERE sample_id = ?"
                                  " AND affordance = ? AND status != ?" + ("" if upto is None else " AND id <= ?") +
                                  ")", (sid, aff, DROPPED) + (() if upto is None else (upto,))).fetchone()[0]
-                out[(sid, aff)] = (pend, _unpack(blob))
+                out[(sid, aff)] = (pend, _unpack_after(blob))
         return out
 
     # --- drafts: unsaved work of the viewer ---------------------------------------------------------------

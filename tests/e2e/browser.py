@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from tests.hang import BROWSER_HANG_S, HANG_S
+
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = Path(os.environ.get("AFFVIZ_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -36,7 +38,7 @@ CHANGE_TOL = 24    # a pixel whose colour moved further than this (any channel) 
 class AffvizServer:
     """``python -m affviz serve PATH --port 0 --model ...`` in a subprocess; its output is kept for messages."""
 
-    def __init__(self, dataset: Path, models: list[str], *, start_timeout: float = 90.0,
+    def __init__(self, dataset: Path, models: list[str], *, start_timeout: float = HANG_S,
                  extra_args: tuple[str, ...] = ()):
         cmd = [sys.executable, "-m", "affviz", "serve", str(dataset), "--port", "0", *extra_args]
         for m in models:
@@ -138,7 +140,8 @@ def _pane_blobs(img: np.ndarray) -> list[tuple[int, int, int, int, int]]:
         ys, xs = np.nonzero(own)
         if count == 0:
             continue
-        x0, x1, y0, y1 = sl[1].start + xs.min(), sl[1].start + xs.max() + 1, sl[0].start + ys.min(), sl[0].start + ys.max() + 1
+        x0, x1 = sl[1].start + xs.min(), sl[1].start + xs.max() + 1
+        y0, y1 = sl[0].start + ys.min(), sl[0].start + ys.max() + 1
         w, h = x1 - x0, y1 - y0
         if dark[sl][own].mean() > 0.25:                      # text
             continue
@@ -155,7 +158,7 @@ def _pane_blobs(img: np.ndarray) -> list[tuple[int, int, int, int, int]]:
     for f in found:
         if f in big:
             continue
-        def gap(b):
+        def gap(b, f=f):
             return max(b[0] - f[2], f[0] - b[2], b[1] - f[3], f[1] - b[3], 0)
         j = min(range(len(joined)), key=lambda k: gap(joined[k]))
         b = joined[j]
@@ -217,7 +220,7 @@ class AffvizPage:
     """One tab on the app: a separate browser context, so a separate viser client and app session."""
 
     def __init__(self, browser, server: AffvizServer, *, viewport: dict | None = None, panes: int | None = None,
-                 timeout: float = 30.0):
+                 timeout: float = BROWSER_HANG_S):
         self.server = server
         self._files = tempfile.TemporaryDirectory(prefix="affviz-e2e-")
         self.context = browser.new_context(viewport=viewport or VIEWPORT)
@@ -240,11 +243,11 @@ class AffvizPage:
         """Close viser's sticky "Software WebGL rendering detected" toast (it swallows clicks at the top left)."""
         toast = self.page.locator("#webgl-software-rendering")
         try:
-            toast.wait_for(state="visible", timeout=5000)
+            toast.wait_for(state="visible", timeout=5000)  # short: a probe, no toast is a pass
         except Exception:  # noqa: BLE001 — hardware GL: no toast
             return
         toast.locator("button").click()
-        toast.wait_for(state="detached", timeout=5000)
+        toast.wait_for(state="detached", timeout=BROWSER_HANG_S * 1000)
 
     def wait_sample_text(self, pattern: str) -> None:
         self.page.get_by_text(re.compile(pattern)).first.wait_for(state="visible")
@@ -308,7 +311,7 @@ class AffvizPage:
         box = track.bounding_box()
         self.page.mouse.click(box["x"] + fraction * box["width"], box["y"] + box["height"] / 2)
         self.page.wait_for_function("([el, old]) => el.getAttribute('aria-valuenow') !== old",
-                                    arg=[thumb.element_handle(), old], timeout=5000)
+                                    arg=[thumb.element_handle(), old], timeout=BROWSER_HANG_S * 1000)
         return float(thumb.get_attribute("aria-valuenow"))
 
     def upload(self, label: str, *, name: str, content: bytes) -> None:
@@ -328,7 +331,7 @@ class AffvizPage:
     def dismiss_notifications(self) -> None:
         """Close every message in the page (they stack at the top left and would cover the panes)."""
         notes = self.page.locator(".mantine-Notification-root")
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + BROWSER_HANG_S  # a hang guard
         while notes.count():
             if time.monotonic() > deadline:
                 raise AssertionError(f"messages stay open: {notes.all_inner_texts()}")
@@ -352,7 +355,7 @@ class AffvizPage:
                                          "height": self.page.viewport_size["height"] - 70})
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
-    def wait_stable(self, *, timeout: float = 20.0, settle: float = 0.25) -> np.ndarray:
+    def wait_stable(self, *, timeout: float = BROWSER_HANG_S, settle: float = 0.25) -> np.ndarray:
         """A screenshot once two in a row, ``settle`` seconds apart, are identical."""
         deadline = time.monotonic() + timeout
         prev = self.shot()
@@ -365,7 +368,7 @@ class AffvizPage:
                 raise AssertionError(f"the view kept changing for {timeout:.0f} s")
             prev = cur
 
-    def wait_panes(self, n: int, *, timeout: float = 30.0,
+    def wait_panes(self, n: int, *, timeout: float = BROWSER_HANG_S,
                    red_in: tuple[int, ...] = ()) -> tuple[np.ndarray, list[Box]]:
         """Wait until the view is still and shows ``n`` panes (and red pixels in the panes ``red_in``, i.e. an
         answer has been drawn there). Returns the screenshot and the pane boxes."""
@@ -381,7 +384,8 @@ class AffvizPage:
                                      f"(screenshot: {FAILURE_PNG})\nserver output:\n{self.server.output[-3000:]}")
             time.sleep(0.3)
 
-    def wait_change(self, before: np.ndarray, box: Box, *, min_pixels: int, timeout: float = 30.0) -> np.ndarray:
+    def wait_change(self, before: np.ndarray, box: Box, *, min_pixels: int,
+                    timeout: float = BROWSER_HANG_S) -> np.ndarray:
         """Poll screenshots until at least ``min_pixels`` pixels in ``box`` differ from ``before``; then the still
         view."""
         deadline = time.monotonic() + timeout

@@ -20,6 +20,7 @@ from affviz.core.metrics import sample_metrics, summarize
 from affviz.formats import open_dataset
 from affviz.paths import DEMO_DATASET
 from tests.e2e.browser import AffvizPage, AffvizServer
+from tests.hang import BROWSER_HANG_MS, BROWSER_HANG_S
 from tests.plugin_models import HeightModel
 
 MODEL = "tests.plugin_models:height"
@@ -70,7 +71,7 @@ def shown_id(page) -> str:
     return page.sample_text().splitlines()[1].strip()
 
 
-def wait_facts(page, pattern: str, *, timeout: float = 30) -> str:
+def wait_facts(page, pattern: str, *, timeout: float = BROWSER_HANG_S) -> str:
     """Wait until the sample facts match ``pattern`` (a regex); returns them."""
     page.page.locator("p", has_text=re.compile(pattern)).first.wait_for(timeout=timeout * 1000)
     return page.sample_text()
@@ -103,7 +104,7 @@ def tab_at(context, server, url: str) -> AffvizPage:
 
 def compute_metrics(page) -> None:
     page.click("Compute dataset metrics")
-    page.page.get_by_text(re.compile(r"height on \S+ \(\d+ tasks\)")).first.wait_for(timeout=90_000)
+    page.page.get_by_text(re.compile(r"height on \S+ \(\d+ tasks\)")).first.wait_for(timeout=BROWSER_HANG_MS)
 
 
 def pick_option(page, label: str, pattern: str) -> str:
@@ -125,7 +126,7 @@ def wait_url(page, **want: str) -> dict[str, list[str]]:
     def ok(url: str) -> bool:
         q = query_of(url)
         return all(q.get(k, [None])[-1] == v for k, v in want.items())
-    page.page.wait_for_url(ok, timeout=15_000)
+    page.page.wait_for_url(ok, timeout=BROWSER_HANG_MS)
     return query_of(page.page.url)
 
 
@@ -149,7 +150,7 @@ def test_worst_first_sorts_by_the_affordance_on_screen_and_jumps_to_the_worst(se
     compute_metrics(page)
     pick_option(page, "Sort by", r"^height · AUC worst first")
     try:
-        facts = wait_facts(page, rf"Sample 1 of {len(listed)}\b", timeout=15)
+        facts = wait_facts(page, rf"Sample 1 of {len(listed)}\b", timeout=BROWSER_HANG_S)
     except Exception:  # noqa: BLE001 — said as what the user sees
         raise AssertionError(f"choosing the sort did not jump to the worst sample: {page.sample_text()!r}") from None
     assert shown_id(page) == expected[0], facts
@@ -349,7 +350,7 @@ def test_the_address_keeps_the_access_token(demo_copy, browser):
         page.set_default_timeout(30_000)
         page.goto(f"{srv.url}/?token={token}&fixedDpr=1")
         page.get_by_text(re.compile(r"Sample 1 of \d+")).first.wait_for()
-        page.wait_for_url(lambda u: "sample" in query_of(u), timeout=15_000)
+        page.wait_for_url(lambda u: "sample" in query_of(u), timeout=BROWSER_HANG_MS)
         q = query_of(page.url)
         assert q["token"] == [token] and q["fixedDpr"] == ["1"]
         context.close()

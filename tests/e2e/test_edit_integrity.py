@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tests.e2e.browser import REPO
+from tests.hang import BROWSER_HANG_MS, HANG_S
 from tests.e2e.test_editing import (GT, centre, click_at, current, dialog, laso_copy, original,  # noqa: F401
                                     ringless_changes, start_editing, values_by_pickle, wait_recolour,
                                     wait_status)
@@ -25,7 +25,7 @@ from tests.e2e.test_editing import (GT, centre, click_at, current, dialog, laso_
 def python(code: str, *args: str) -> str:
     """Run ``code`` in a new Python process (as a researcher's script); its last line of output."""
     out = subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=REPO, capture_output=True, text=True,
-                         timeout=120)
+                         timeout=HANG_S)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
 
@@ -84,7 +84,7 @@ def test_a_save_from_the_page_never_undoes_a_revert_made_by_another_process(laso
     wait_status(page, "1 unsaved change")
     page.click("Save")
     refused = page.page.get_by_role("dialog").filter(has_text="Saved by someone else")
-    page.page.get_by_text(re.compile(r"^Editing .*all saved")).or_(refused).first.wait_for(timeout=20000)
+    page.page.get_by_text(re.compile(r"^Editing .*all saved")).or_(refused).first.wait_for(timeout=BROWSER_HANG_MS)
     final = values_by_pickle(root, sid, aff)
     if refused.is_visible():
         np.testing.assert_array_equal(final, reverted)          # refused: nothing written
@@ -131,7 +131,7 @@ def test_a_label_file_rewritten_by_another_program_is_shown_and_never_overwritte
     wait_status(page, "1 unsaved change")
     page.click("Save")
     refused = page.page.get_by_role("dialog").filter(has_text="Saved by someone else")
-    page.page.get_by_text(re.compile(r"^Editing .*all saved")).or_(refused).first.wait_for(timeout=20000)
+    page.page.get_by_text(re.compile(r"^Editing .*all saved")).or_(refused).first.wait_for(timeout=BROWSER_HANG_MS)
     final = values_by_pickle(root, sid, aff)
     if refused.is_visible():
         assert not final.any()
@@ -146,7 +146,7 @@ def test_a_label_file_rewritten_by_another_program_is_shown_and_never_overwritte
     click_at(page, x + 35, y + 20)
     wait_status(page, "1 unsaved change")
     python(REWRITE, root, split, shape, aff, other, 0.25)
-    page.notification("Saved elsewhere").wait_for(timeout=20000)
+    page.notification("Saved elsewhere").wait_for(timeout=BROWSER_HANG_MS)
     page.click("Save")
     dialog(page, "Saved by someone else").get_by_role("button", name="Cancel").click()
     assert np.all(values_by_pickle(root, sid, aff) == 0.25)
@@ -200,13 +200,13 @@ def test_versions_count_per_channel_and_history_says_what_each_button_does(laso_
     page.choose("Journaled edit", opts[1])
     page.page.get_by_text(re.compile(r"Restore this version: restore the state after edit #3")).wait_for()
     page.click("Restore this version")
-    page.notification("Restored").wait_for(timeout=20000)
+    page.notification("Restored").wait_for(timeout=BROWSER_HANG_MS)
     np.testing.assert_array_equal(values_by_pickle(root, sid, aff), v1)
     wait_status(page, "version 3 (edit #5)")
     # "Undo this edit" on v1: the state before edit #3 (the original), like ds.revert(3).
     page.choose("Journaled edit", history_options(page)[2])
     page.click("Undo this edit")
-    page.notification("Undone").wait_for(timeout=20000)
+    page.notification("Undone").wait_for(timeout=BROWSER_HANG_MS)
     np.testing.assert_array_equal(values_by_pickle(root, sid, aff), orig)
     notes = python("import sys, affviz; ds = affviz.open_dataset(sys.argv[1]); "
                    "print([e.note for e in ds.channel_history(sys.argv[2], sys.argv[3])][-2:])", root, sid, aff)
@@ -229,7 +229,7 @@ def test_the_author_is_kept_in_the_browser_and_a_revert_from_python_records_its_
     _, boxes = page.wait_panes(3, red_in=(GT,))
     start_editing(page, mode="set")
     page.page.wait_for_function("el => el.value === 'ana'", arg=page.field("Author").element_handle(),
-                                timeout=20000)
+                                timeout=BROWSER_HANG_MS)
     wait_status(page, "as ana (via 127.0.0.1, tab")    # shown in the panel: who the saves will name
     click_at(page, *centre(boxes[GT]))
     wait_status(page, "1 unsaved change")
@@ -240,7 +240,7 @@ def test_the_author_is_kept_in_the_browser_and_a_revert_from_python_records_its_
     assert re.fullmatch(r"ana \(via 127\.0\.0\.1, tab \d+\)", author), author
     python("import sys, affviz; affviz.open_dataset(sys.argv[1]).revert(int(sys.argv[2]), author='bob')",
            root, edit_id)
-    page.page.get_by_text(re.compile(r"^Editing .*version 2 .*")).first.wait_for(timeout=20000)
+    page.page.get_by_text(re.compile(r"^Editing .*version 2 .*")).first.wait_for(timeout=BROWSER_HANG_MS)
     assert history_options(page)[0].split(" · ")[3] == "bob"
 
 
@@ -276,16 +276,17 @@ def test_an_affordance_added_in_the_page_is_kept_and_the_labelled_list_follows_s
     sid, _ = current(page)
     start_editing(page, mode="set")
     add_affordance(page, "Tilt open")
-    page.notification("Affordance added").wait_for(timeout=20000)
+    page.notification("Affordance added").wait_for(timeout=BROWSER_HANG_MS)
     assert "tilt_open" in json.loads((root / "affviz.json").read_text())["affordances"]
     assert "tilt_open" in page.options("Affordance")
     page.choose("Affordance", "tilt_open")
     # Nothing is labelled for it yet: the list is every sample, still on the one in the panes.
     wait_status(page, "all saved")
-    page.page.get_by_text(re.compile(r"^Editing tilt_open of " + re.escape(sid))).first.wait_for(timeout=20000)
+    editing = page.page.get_by_text(re.compile(r"^Editing tilt_open of " + re.escape(sid)))
+    editing.first.wait_for(timeout=BROWSER_HANG_MS)
     box = page.page.locator("xpath=//label[normalize-space()='Only samples labelled for it']"
                             "/following::input[@type='checkbox'][1]")
-    page.page.wait_for_function("el => !el.checked", arg=box.element_handle(), timeout=20000)
+    page.page.wait_for_function("el => !el.checked", arg=box.element_handle(), timeout=BROWSER_HANG_MS)
     page.wait_sample_text(r"Sample \d+ of 3")
     assert current(page) == (sid, "tilt_open")
     still = page.wait_stable()
@@ -306,6 +307,6 @@ def test_a_format_with_a_fixed_affordance_list_refuses_a_new_name_and_says_why(l
     start_editing(page)
     add_affordance(page, "tilt_open")
     note = page.notification("Cannot do that")
-    note.wait_for(timeout=20000)
+    note.wait_for(timeout=BROWSER_HANG_MS)
     assert "fixed list of affordances" in note.inner_text()
     assert "tilt_open" not in page.options("Affordance")

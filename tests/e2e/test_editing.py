@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from tests.e2e.browser import REPO, AffvizPage, changed
+from tests.hang import BROWSER_HANG_MS, BROWSER_HANG_S, HANG_S
 from tests.fixtures import laso as fx_laso
 from tests.plugin_models import QuestionModel
 
@@ -76,7 +77,7 @@ def ringless_changes(a: np.ndarray, b: np.ndarray, box) -> int:
     return int((diff & ~ring(a) & ~ring(b)).sum())
 
 
-def wait_recolour(page, before: np.ndarray, box, *, min_pixels: int, timeout: float = 30.0) -> np.ndarray:
+def wait_recolour(page, before: np.ndarray, box, *, min_pixels: int, timeout: float = BROWSER_HANG_S) -> np.ndarray:
     """The still view once at least ``min_pixels`` pixels of ``box`` (brush ring aside) changed from ``before``."""
     deadline = time.monotonic() + timeout
     while ringless_changes(before, page.shot(), box) < min_pixels:
@@ -92,12 +93,12 @@ def centre(box) -> tuple[int, int]:
 
 def wait_status(page, text: str) -> None:
     """Wait for the Edit panel's status line (the GT pane's title says the same, but is drawn in the canvas)."""
-    page.page.get_by_text(re.compile(r"^Editing .*" + re.escape(text))).first.wait_for(timeout=20000)
+    page.page.get_by_text(re.compile(r"^Editing .*" + re.escape(text))).first.wait_for(timeout=BROWSER_HANG_MS)
 
 
 def dialog(page, title: str):
     d = page.page.get_by_role("dialog").filter(has_text=title)
-    d.wait_for(timeout=20000)
+    d.wait_for(timeout=BROWSER_HANG_MS)
     return d
 
 
@@ -106,7 +107,7 @@ def values_in_new_process(root: Path, sid: str, aff: str) -> np.ndarray:
     code = ("import json, sys, affviz; ds = affviz.open_dataset(sys.argv[1]); "
             "print(json.dumps(ds.sample(sys.argv[2]).labels[sys.argv[3]].tolist()))")
     out = subprocess.run([sys.executable, "-c", code, str(root), sid, aff], cwd=REPO, capture_output=True,
-                         text=True, timeout=120, check=True).stdout
+                         text=True, timeout=HANG_S, check=True).stdout
     return np.asarray(json.loads(out.strip().splitlines()[-1]), dtype=np.float32)
 
 
@@ -164,7 +165,7 @@ def test_click_paints_undo_restores_and_save_reaches_the_laso_files(laso_copy, s
     code = ("import sys, affviz; e = affviz.open_dataset(sys.argv[1]).history(sys.argv[2])[-1]; "
             "print(e.author, e.tool, e.affordance, sep='|')")
     out = subprocess.run([sys.executable, "-c", code, str(root), sid], cwd=REPO, capture_output=True, text=True,
-                         timeout=120, check=True).stdout.strip().splitlines()[-1].split("|")
+                         timeout=HANG_S, check=True).stdout.strip().splitlines()[-1].split("|")
     assert re.fullmatch(r"ana \(via 127\.0\.0\.1, tab \d+\)", out[0]), out
     assert out[1:] == ["brush-set", aff]
 
@@ -189,7 +190,7 @@ def test_box_select_then_set(laso_copy, serve, open_page):
     page.page.keyboard.up("Shift")
     m.move(5, 5)
     label = page.page.get_by_text(re.compile(r"\d+ points selected")).first
-    label.wait_for(timeout=20000)
+    label.wait_for(timeout=BROWSER_HANG_MS)
     selected = int(label.inner_text().split()[0])
     assert selected > 10
     tinted = page.wait_change(still, box, min_pixels=20)     # the selection is shown (tinted)
@@ -254,7 +255,7 @@ def test_two_tabs_a_save_refreshes_the_other_and_a_stale_save_is_refused(laso_co
     wait_status(a, "1 unsaved change")
     a.click("Save")
     wait_status(a, "all saved")
-    b.notification("Saved elsewhere").wait_for(timeout=20000)
+    b.notification("Saved elsewhere").wait_for(timeout=BROWSER_HANG_MS)
     saved_by_a = values_by_pickle(root, sid, aff)
     b.click("Save")
     d = dialog(b, "Saved by someone else")
@@ -271,7 +272,7 @@ def test_two_tabs_a_save_refreshes_the_other_and_a_stale_save_is_refused(laso_co
     # "Restore this version" on ana's second save brings her labels back (as a new edit), in the files too.
     b.page.get_by_role("option", name=options[1], exact=True).click()
     b.click("Restore this version")
-    b.notification("Restored").wait_for(timeout=20000)
+    b.notification("Restored").wait_for(timeout=BROWSER_HANG_MS)
     np.testing.assert_array_equal(values_by_pickle(root, sid, aff), saved_by_a)
 
 
@@ -279,9 +280,9 @@ def test_read_only_server_refuses_editing(laso_copy, serve, open_page):
     root, _ = laso_copy
     page = open_page(serve(root, "--read-only"), panes=3)
     page.set_checkbox("Edit labels", True)
-    page.notification("Read-only").wait_for(timeout=20000)
+    page.notification("Read-only").wait_for(timeout=BROWSER_HANG_MS)
     box = page.page.locator("xpath=//label[normalize-space()='Edit labels']/following::input[@type='checkbox'][1]")
-    page.page.wait_for_function("el => !el.checked", arg=box.element_handle(), timeout=10000)
+    page.page.wait_for_function("el => !el.checked", arg=box.element_handle(), timeout=BROWSER_HANG_MS)
     assert not page.page.get_by_text("Click: dab").is_visible()
     assert not (root / ".affviz").exists()
 
@@ -301,7 +302,7 @@ def test_drafts_survive_sigkill_and_are_offered_back(laso_copy, serve, browser, 
     painted = page.wait_stable()
     page.close()
     server.proc.send_signal(signal.SIGKILL)
-    server.proc.wait(timeout=20)
+    server.proc.wait(timeout=HANG_S)
 
     again = open_page(serve(root))      # the new server offers the draft back at once, over the panes
     d = dialog(again, "Recover 2 unsaved edits?")
@@ -339,13 +340,14 @@ def test_metrics_follow_the_edited_ground_truth(laso_copy, serve, open_page):
     wait_status(page, "1 unsaved change")
     page.page.wait_for_function(
         "name => [...document.querySelectorAll('tr')].some(r => r.innerText.includes(name) && "
-        "r.innerText.includes('0.000') && r.innerText.includes('100.0'))", arg=QuestionModel.name, timeout=20000)
+        "r.innerText.includes('0.000') && r.innerText.includes('100.0'))", arg=QuestionModel.name,
+        timeout=BROWSER_HANG_MS)
     row = model_row(page)
     assert row[1] == "100.0" and row[3] == "1.000" and row[4] == "0.000", row    # ... so it scores perfectly
     page.click("Undo")
     wait_status(page, "all saved")
     page.page.wait_for_function(
         "([name, mae]) => [...document.querySelectorAll('tr')].some(r => r.innerText.includes(name) && "
-        "r.innerText.includes(mae))", arg=[QuestionModel.name, before[4]], timeout=20000)
+        "r.innerText.includes(mae))", arg=[QuestionModel.name, before[4]], timeout=BROWSER_HANG_MS)
     page.click("Binarise at threshold")
     wait_status(page, "1 unsaved change")

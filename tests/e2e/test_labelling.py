@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from tests.e2e.browser import changed
+from tests.hang import BROWSER_HANG_MS, BROWSER_HANG_S, HANG_S
 from tests.e2e.conftest import COLOUR_MODEL, QUESTION_MODEL
 from tests.e2e.test_editing import centre, current, dialog, values_by_pickle, wait_status
 from tests.fixtures import laso as fx_laso
@@ -75,7 +76,7 @@ def hover(page, x: int, y: int) -> None:
     time.sleep(0.3)
 
 
-def ring(page, *, timeout: float = 10.0):
+def ring(page, *, timeout: float = BROWSER_HANG_S):
     """The brush cursor's (centre x, centre y, diameter) in page pixels, once it is shown."""
     loc = page.page.locator(RING)
     loc.wait_for(state="visible", timeout=timeout * 1000)
@@ -100,7 +101,7 @@ def front_click_point(box) -> tuple[int, int]:
     return x, y + (box.y1 - box.y0) // 8
 
 
-def answer_line(page, model: str, pattern: str, *, timeout: float = 30.0) -> str:
+def answer_line(page, model: str, pattern: str, *, timeout: float = BROWSER_HANG_S) -> str:
     """The Ask folder's line about ``model`` once it matches ``pattern`` (what its pane's caption says too: the
     canvas draws labels on the GPU, out of reach of the page's text)."""
     loc = page.page.locator("p", has_text=re.compile(rf"{re.escape(model)}: {pattern}")).first
@@ -124,13 +125,13 @@ def test_the_brush_cursor_follows_the_pointer_and_no_ring_stays_behind(boxes, se
     assert abs(cx2 - (x + 15)) <= 2 and abs(cy2 - (y + 5)) <= 2     # it moves with the pointer
     # Over another pane, or off the objects: no ring.
     hover(page, *centre(panes[1]))
-    page.page.locator(RING).wait_for(state="hidden", timeout=10000)
+    page.page.locator(RING).wait_for(state="hidden", timeout=BROWSER_HANG_MS)
     # Paint a dab, move away: nothing cyan is left in the GT pane (old: a ring stayed at the last dab).
     hover(page, x, y)
     page.page.mouse.click(x, y)
     wait_status(page, "1 unsaved change")
     page.page.mouse.move(5, 5)
-    page.page.locator(RING).wait_for(state="hidden", timeout=10000)
+    page.page.locator(RING).wait_for(state="hidden", timeout=BROWSER_HANG_MS)
     still = page.wait_stable()
     assert cyan(panes[GT].of(still)).sum() == 0
     # The 0 key makes the brush larger, and the ring says so.
@@ -138,7 +139,7 @@ def test_the_brush_cursor_follows_the_pointer_and_no_ring_stays_behind(boxes, se
     _, _, before = ring(page)
     page.page.keyboard.press("0")
     page.page.wait_for_function(f"d => document.querySelector('{RING}').getBoundingClientRect().width > d + 1",
-                                arg=before, timeout=10000)
+                                arg=before, timeout=BROWSER_HANG_MS)
 
 
 def test_a_single_click_paints_the_whole_patch_under_the_brush(boxes, serve, open_page):
@@ -198,7 +199,7 @@ def test_polygon_select_takes_the_visible_points_inside_the_clicked_corners(boxe
     page.page.mouse.move(5, 5)
     page.page.keyboard.press("Enter")                         # closes the polygon (the button does the same)
     label = page.page.get_by_text(re.compile(r"\d+ points selected")).first
-    label.wait_for(timeout=20000)
+    label.wait_for(timeout=BROWSER_HANG_MS)
     n = int(label.inner_text().split()[0])
     assert n > 10
     tinted = page.wait_change(still, panes[GT], min_pixels=20)
@@ -254,7 +255,7 @@ def test_smooth_selection_only_leaves_the_rest_alone(laso_copy, serve, open_page
     m.up()
     page.page.keyboard.up("Shift")
     label = page.page.get_by_text(re.compile(r"\d+ points selected")).first
-    label.wait_for(timeout=20000)
+    label.wait_for(timeout=BROWSER_HANG_MS)
     n = int(label.inner_text().split()[0])
     page.set_checkbox("Smooth selection only", True)
     page.let_gui_send()
@@ -284,15 +285,15 @@ def test_shortcuts_pick_tools_and_brush_size_but_not_while_typing(laso_copy, ser
     for key, want in (("x", "erase"), ("m", "smooth"), ("b", "set")):
         page.page.keyboard.press(key)
         page.page.wait_for_function("([el, v]) => el.value === v", arg=[mode.element_handle(), want],
-                                    timeout=10000)
+                                    timeout=BROWSER_HANG_MS)
     r0 = float(radius.get_attribute("aria-valuenow"))
     page.page.keyboard.press("0")
     page.page.wait_for_function("([el, v]) => parseFloat(el.getAttribute('aria-valuenow')) > v",
-                                arg=[radius.element_handle(), r0], timeout=10000)
+                                arg=[radius.element_handle(), r0], timeout=BROWSER_HANG_MS)
     page.page.keyboard.press("9")
     page.page.keyboard.press("9")
     page.page.wait_for_function("([el, v]) => parseFloat(el.getAttribute('aria-valuenow')) < v",
-                                arg=[radius.element_handle(), r0], timeout=10000)
+                                arg=[radius.element_handle(), r0], timeout=BROWSER_HANG_MS)
     # Typing an x into the Author field is text, not the eraser.
     page.field("Author").click()
     page.page.keyboard.type("xm")
@@ -353,7 +354,7 @@ def test_enter_in_the_question_box_grounds_and_an_empty_question_says_so(laso_se
     box.fill("")
     page.let_gui_send()
     page.click("Ground")
-    page.notification("Empty question").wait_for(timeout=20000)
+    page.notification("Empty question").wait_for(timeout=BROWSER_HANG_MS)
     assert "needs a question" in answer_line(page, "question", "needs a question")
 
 
@@ -364,7 +365,7 @@ def val_predictions(laso_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pred") / "height-val"
     r = subprocess.run([sys.executable, "-m", "affviz", "predict", str(laso_dir), "--model",
                         "tests.plugin_models:height", "--split", "val", "--out", str(out)], capture_output=True,
-                       text=True, timeout=300)
+                       text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -399,5 +400,5 @@ def test_an_image_of_another_affordance_is_flagged_and_not_scored(piad_server, o
     text = answer_line(page, "colour", r"\d+ ms · ⚠ not scored")
     assert repr(img_aff) in text and repr(aff) in text
     row = page.page.locator("tr", has_text="not scored").first     # the Metrics table withholds its numbers
-    row.wait_for(timeout=20000)
+    row.wait_for(timeout=BROWSER_HANG_MS)
     assert "colour" in row.inner_text() and not re.search(r"\d+\.\d", row.inner_text()), row.inner_text()

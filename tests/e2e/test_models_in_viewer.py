@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from tests.e2e.browser import AffvizServer, drawn_count, reddish
+from tests.hang import BROWSER_HANG_MS, BROWSER_HANG_S, HANG_S
 from tests.e2e.conftest import QUESTION_MODEL
 
 
@@ -15,7 +16,8 @@ def saved_height(laso_dir, tmp_path_factory):
     """``affviz predict`` of the height model on the LASO fixture: a prediction folder."""
     out = tmp_path_factory.mktemp("pred") / "height-saved"
     r = subprocess.run([sys.executable, "-m", "affviz", "predict", str(laso_dir), "--model",
-                        "tests.plugin_models:height", "--out", str(out)], capture_output=True, text=True, timeout=300)
+                        "tests.plugin_models:height", "--out", str(out)],
+                       capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -50,9 +52,9 @@ def test_models_added_from_the_page_become_panes(allowing_server, saved_height, 
     page.choose("Model", "(folder or module:factory below)")
     page.type_into("Checkpoint / folder", str(saved_height))
     page.click("Add model")
-    page.notification("Model added").wait_for(timeout=60_000)
+    page.notification("Model added").wait_for(timeout=BROWSER_HANG_MS)
     page.dismiss_notifications()
-    img, boxes = page.wait_panes(4, red_in=(0, 1, 2), timeout=60)
+    img, boxes = page.wait_panes(4, red_in=(0, 1, 2), timeout=BROWSER_HANG_S)
     assert reddish(img, boxes[2]) > drawn_count(img, boxes[2]) // 10
     # A registered model by name: the built-in question model of affviz itself.
     options = page.options("Model")
@@ -60,9 +62,9 @@ def test_models_added_from_the_page_become_panes(allowing_server, saved_height, 
     page.choose("Model", "default-text")
     page.type_into("Checkpoint / folder", "")
     page.click("Add model")
-    page.notification("Model added").wait_for(timeout=120_000)
+    page.notification("Model added").wait_for(timeout=BROWSER_HANG_MS)
     page.dismiss_notifications()
-    page.wait_panes(5, timeout=120)
+    page.wait_panes(5, timeout=BROWSER_HANG_S)
     # A second tab of the same server offers the added models too.
     other = open_page(server)
     other.wait_panes(5)

@@ -18,6 +18,7 @@ import pytest
 from PIL import Image
 
 from tests.e2e.browser import FAILURE_PNG, AffvizServer, Box, drawn, find_panes, reddish
+from tests.hang import BROWSER_HANG_MS, BROWSER_HANG_S
 from tests.plugin_models import _ramp, question_ramp
 
 VIEWPORT = {"width": 1600, "height": 900}
@@ -58,7 +59,8 @@ def seeing_dir(tmp_path_factory) -> tuple[Path, dict]:
     np.save(root / "points/shell.npy", shell_v)
     np.savez(root / "labels/box.npz", grasp=box_grasp, contain=(box[:, 2] > 0.9).astype(np.float32))
     np.savez(root / "labels/shell.npz", grasp=shell_grasp, contain=np.zeros(len(shell_v), np.float32))
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in shell_v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in shell_f]
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in shell_v]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in shell_f]
     (root / "meshes/shell.obj").write_text("\n".join(lines) + "\n")
     manifest = {"format": "affviz", "version": 1, "affordances": ["grasp", "contain"], "samples": [
         {"id": "box", "class": "box", "split": "test", "points": "points/box.npy", "labels": "labels/box.npz"},
@@ -86,7 +88,7 @@ def _open(open_page, servers, n: int):
     page = open_page(servers(n), viewport=VIEWPORT)
     if n == 6:
         page.set_checkbox("Argmax of all GT affordances", True)
-    img, boxes = page.wait_panes(n, timeout=60)
+    img, boxes = page.wait_panes(n, timeout=BROWSER_HANG_S)
     return page, img, boxes
 
 
@@ -254,7 +256,7 @@ def test_the_question_is_shown_with_its_prediction(servers, open_page):
         before = page.shot()
         page.type_into("Question", question)
         page.click("Ground")
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + BROWSER_HANG_S  # a hang guard
         while time.monotonic() < deadline:
             img = page.wait_stable()
             if (np.abs(img.astype(np.int16) - before).max(axis=2) > 24).sum() > 30:
@@ -266,8 +268,8 @@ def test_the_question_is_shown_with_its_prediction(servers, open_page):
     short = title_height("Grab it?")
     long = title_height("Which part of this long flat box would you take hold of with one hand to lift it up and "
                         "carry it across the room without tipping it over?")
-    assert long >= short + 12, f"the model's title block is {short} px tall for a short question and {long} px for a " \
-                               "long one: the question is not in the canvas"
+    assert long >= short + 12, (f"the model's title block is {short} px tall for a short question and {long} px "
+                                "for a long one: the question is not in the canvas")
 
 
 def test_the_interaction_image_is_shown_in_its_pane(piad_server, piad_dir, open_page):
@@ -288,12 +290,12 @@ def test_the_interaction_image_is_shown_in_its_pane(piad_server, piad_dir, open_
         return int((np.abs(page.wait_stable().astype(np.int16) - colour).max(axis=2) < 30).sum())
 
     page.choose("Interaction image", shown)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + BROWSER_HANG_S  # a hang guard
     while pixels_of(colours[shown]) <= 300 and time.monotonic() < deadline:
         time.sleep(0.3)
     assert pixels_of(colours[shown]) > 300, f"the picked image ({colours[shown]}) is not in the canvas"
     page.choose("Interaction image", other)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + BROWSER_HANG_S  # a hang guard
     while pixels_of(colours[shown]) > 30 and time.monotonic() < deadline:
         time.sleep(0.3)
     assert pixels_of(colours[shown]) <= 30, "the canvas still shows the previous picture"
@@ -305,7 +307,7 @@ def test_png_export_is_the_cropped_view_at_the_chosen_width_named_by_affordance(
     page.field("PNG width (px)").click()
     page.page.get_by_role("option", name="1280", exact=True).click()
     page.let_gui_send()
-    with page.page.expect_download(timeout=120_000) as dl:
+    with page.page.expect_download(timeout=BROWSER_HANG_MS) as dl:
         page.click("Download view (PNG)")
     name = dl.value.suggested_filename
     assert name.endswith(".png") and "grasp" in name, name
@@ -331,7 +333,7 @@ def test_clicking_a_point_shows_its_ground_truth_and_model_values(servers, open_
     k = np.argmin(np.abs(xs - xs.mean()) + np.abs(ys - ys.mean()))   # a drawn pixel near the middle
     page.page.mouse.click(gt.x0 + int(xs[k]), gt.y0 + int(ys[k]))
     readout = page.page.locator("table", has=page.page.get_by_text(re.compile(r"^GT · grasp$")))
-    readout.first.wait_for(timeout=20_000)
+    readout.first.wait_for(timeout=BROWSER_HANG_MS)
     text = page.page.locator("p", has_text=re.compile(r"Point \d+ of")).first.inner_text()
     i = int(re.search(r"Point (\d+) of", text).group(1))
     cells = readout.first.locator("td").all_inner_texts()
@@ -355,7 +357,7 @@ def test_hide_far_side_stops_a_label_behind_the_wall_showing_through(servers, op
     through = reddish(img, gt)
     assert through > 150, f"the test needs the label to show through without the option ({through} red pixels)"
     page.set_checkbox("Hide far side (thin walls)", True)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + BROWSER_HANG_S  # a hang guard
     while True:
         img = page.wait_stable()
         hidden = reddish(img, find_panes(img)[0])

@@ -11,6 +11,7 @@ import re
 import numpy as np
 
 from tests.e2e.browser import changed, drawn_count, element_pixels, image_bytes, load_rgb
+from tests.hang import BROWSER_HANG_MS
 from tests.plugin_models import image_ramp
 
 GT, MODEL, DIFF = 0, 1, 2
@@ -71,7 +72,8 @@ def test_bad_uploads_show_an_error_and_the_page_keeps_working(piad_server, piad_
     # Over 20 MB (a real PNG header, so only its size is wrong).
     big = image_bytes((0, 0, 255)) + bytes(21 * 2**20)
     page.upload("Upload image", name="huge.png", content=big)
-    page.notification("Cannot do that").filter(has_text="huge.png").filter(has_text="20 MB").wait_for(timeout=60_000)
+    refused = page.notification("Cannot do that").filter(has_text="huge.png").filter(has_text="20 MB")
+    refused.wait_for(timeout=BROWSER_HANG_MS)
     page.dismiss_notifications()
     # Nothing changed: the same picture is chosen and the panes are as they were.
     assert shown_image(page, by_name) == shown

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests.e2e.browser import AffvizPage, AffvizServer
+from tests.hang import BROWSER_HANG_MS
 from tests.e2e.conftest import QUESTION_MODEL
 from tests.fixtures.security import XSS_FRAME, XSS_IMG, ServeProcess, build_xss_dataset
 
@@ -64,7 +65,7 @@ def test_a_page_of_another_origin_gets_no_frames(browser, laso_server, open_page
         page = ctx.new_page()
         page.goto(foreign_site)
         page.evaluate("([p, s]) => window.probe(p, s)", [port, proto])
-        page.wait_for_function("() => window.closed_ || window.frames_ > 0", timeout=20000)
+        page.wait_for_function("() => window.closed_ || window.frames_ > 0", timeout=BROWSER_HANG_MS)
         time.sleep(1.0)
         assert page.evaluate("() => [window.opened_, window.frames_]") == [False, 0]
     finally:
@@ -73,7 +74,7 @@ def test_a_page_of_another_origin_gets_no_frames(browser, laso_server, open_page
     own = open_page(laso_server)
     own.page.evaluate("""([p, s]) => { window.frames_ = 0; const ws = new WebSocket('ws://127.0.0.1:' + p, [s]);
                            ws.onmessage = () => { window.frames_ += 1; }; window.ws_ = ws; }""", [port, proto])
-    own.page.wait_for_function("() => window.frames_ > 0", timeout=20000)
+    own.page.wait_for_function("() => window.frames_ > 0", timeout=BROWSER_HANG_MS)
     own.page.evaluate("() => window.ws_.close()")
 
 
@@ -88,10 +89,11 @@ def test_beyond_loopback_the_browser_needs_the_printed_address(browser, laso_dir
         assert r.status == 403 and "token" in page.content()
         page.goto(f"{srv.url}/?token={srv.token}&fixedDpr=1")
         page.wait_for_selector("canvas")
-        page.get_by_text("Sample 1 of").first.wait_for(timeout=60000)   # the websocket is up and driving the page
+        # the websocket is up and driving the page
+        page.get_by_text("Sample 1 of").first.wait_for(timeout=BROWSER_HANG_MS)
         # A reload without the token in the address works from the cookie.
         page.goto(f"{srv.url}/?fixedDpr=1")
-        page.get_by_text("Sample 1 of").first.wait_for(timeout=60000)
+        page.get_by_text("Sample 1 of").first.wait_for(timeout=BROWSER_HANG_MS)
         # Another browser (no cookie) that only knows the address is refused.
         other = browser.new_context()
         p2 = other.new_page()
@@ -137,38 +139,38 @@ def test_hostile_names_show_literally_and_run_nothing(browser, tmp_path):
         a.page.get_by_text("Click: dab").wait_for()
         a.type_into("Author", AUTHOR)
         a.click("Smooth")
-        a.page.get_by_text("unsaved change").first.wait_for(timeout=20000)
+        a.page.get_by_text("unsaved change").first.wait_for(timeout=BROWSER_HANG_MS)
         a.let_gui_send()
         time.sleep(0.5)
         a.close()
         pages.remove(a)
         b = tab()
         d = b.page.get_by_role("dialog").filter(has_text="Recover")
-        d.wait_for(timeout=20000)
+        d.wait_for(timeout=BROWSER_HANG_MS)
         time.sleep(1.0)
         assert AUTHOR in d.inner_text() and "(via 127.0.0.1, tab" in d.inner_text(), d.inner_text()
         no_script_ran(b.page)
         b.page.screenshot(path=str(SHOTS / "xss-recover-dialog.png"))
         d.get_by_role("button", name="Discard them").click()
-        d.wait_for(state="detached", timeout=20000)
+        d.wait_for(state="detached", timeout=BROWSER_HANG_MS)
 
         # B edits; C (the hostile author) saves first; B's save is refused in a dialog naming C.
         b.set_checkbox("Edit labels", True)
         b.page.get_by_text("Click: dab").wait_for()
         b.click("Smooth")
-        b.page.get_by_text("unsaved change").first.wait_for(timeout=20000)
+        b.page.get_by_text("unsaved change").first.wait_for(timeout=BROWSER_HANG_MS)
         c = tab()
         c.set_checkbox("Edit labels", True)
         c.page.get_by_text("Click: dab").wait_for()
         c.type_into("Author", AUTHOR)
         c.click("Binarise at threshold")
-        c.page.get_by_text("unsaved change").first.wait_for(timeout=20000)
+        c.page.get_by_text("unsaved change").first.wait_for(timeout=BROWSER_HANG_MS)
         c.click("Save")
-        c.page.get_by_text("all saved").first.wait_for(timeout=20000)
+        c.page.get_by_text("all saved").first.wait_for(timeout=BROWSER_HANG_MS)
         b.dismiss_notifications()
         b.click("Save")
         d = b.page.get_by_role("dialog").filter(has_text="Saved by someone else")
-        d.wait_for(timeout=20000)
+        d.wait_for(timeout=BROWSER_HANG_MS)
         time.sleep(1.0)
         assert AUTHOR in d.inner_text(), d.inner_text()
         no_script_ran(b.page)
@@ -196,7 +198,7 @@ def test_an_upload_bomb_is_refused_in_the_page(laso_server, open_page):
     page.dismiss_notifications()
     page.upload("Upload image", name="bomb.png", content=buf.getvalue())
     note = page.notification("Cannot do that")
-    note.wait_for(timeout=30000)
+    note.wait_for(timeout=BROWSER_HANG_MS)
     text = note.inner_text()
     assert "bomb.png" in text and "12000 x 12000" in text and "50 Mpixel" in text, text
     assert "(uploaded image)" not in page.page.content()   # nothing was taken in
@@ -204,7 +206,7 @@ def test_an_upload_bomb_is_refused_in_the_page(laso_server, open_page):
     page.dismiss_notifications()
     page.upload("Upload image", name="huge.jpg", content=b"\xff\xd8" + bytes(25 * 2**20))
     note = page.notification("Cannot do that").filter(has_text="huge.jpg")
-    note.wait_for(timeout=60000)
+    note.wait_for(timeout=BROWSER_HANG_MS)
     assert "huge.jpg" in note.inner_text() and "limit is 20 MB" in note.inner_text()
     page.dismiss_notifications()
     assert laso_server.alive()

@@ -1,0 +1,107 @@
+"""Test markers: ``e2e`` for every browser test (all of tests/e2e), ``slow`` for the tests listed in ``SLOW``.
+
+The fast loop is ``python -m pytest -m "not slow and not e2e"``; CI runs everything. ``SLOW`` is kept here, not as
+decorators, so that one file says what the fast loop leaves out. Each entry was measured with ``--durations=0`` and
+its CPU time (wall times on the shared 2-core machine were inflated 3-6x by load): a test of 5 s of CPU or more,
+about 10 s of wall time under load, is slow; that cut keeps the fast loop near two minutes.
+
+An entry names a test function (``file::function`` or ``file::Class::function``, parameters left out) or a whole
+file; an entry whose file or function no longer exists fails the run (checked by reading the file), so the list
+cannot silently go stale when a test is renamed.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+# Hypothesis fails an example that runs over 200 ms by default: a wall-clock assertion, off for every test here.
+settings.register_profile("affviz", deadline=None)
+settings.load_profile("affviz")
+
+E2E_DIR = Path(__file__).parent / "e2e"
+
+SLOW: frozenset[str] = frozenset({
+    # CPU seconds of the slowest case (this process and its subprocesses), measured 2026-12-17.
+    "tests/test_default_models.py::test_a_tiny_training_run_lowers_the_loss_and_loads",  # 7 s
+    "tests/test_default_models.py::test_an_interrupted_training_run_resumes_to_the_same_result",  # 7 s
+    "tests/test_default_models.py::test_both_models_run_with_networking_disabled",  # 6 s
+    "tests/test_eval_protocol.py::test_noise_sweep_table_and_plot",  # 10 s
+    "tests/test_eval_protocol.py::test_predict_then_eval_equals_running_the_model",  # 63 s
+    "tests/test_eval_protocol.py::test_votes_and_official_seeds",  # 11 s
+    "tests/test_examples.py::test_02_evaluate_a_model",  # 16 s
+    "tests/test_examples.py::test_05_compare_saved_predictions",  # 18 s
+    "tests/test_multiprocess.py::test_first_saves_of_a_plain_folder_from_four_processes_leave_no_orphan_files",  # 7 s
+    "tests/test_multiprocess.py::test_four_processes_saving_different_samples_of_one_file_lose_nothing",  # 9 s
+    "tests/test_multiprocess.py::test_two_processes_saving_from_one_base_version_never_both_succeed",  # 8 s
+    "tests/test_nothing_lost.py::test_sigkill_during_a_burst_of_saves",  # 6 s
+    "tests/test_pointnet2.py::test_a_sample_does_not_depend_on_its_batch_when_starts_are_fixed",  # 8 s
+    "tests/test_pointnet2.py::test_encoder_and_decoder_equal_the_reference",  # 10 s
+    "tests/test_pointnet2.py::test_seeded_generator_is_deterministic_and_leaves_the_global_rng_alone",  # 9 s
+    "tests/test_pointnet2.py::test_seeded_like_the_reference_three_draws_per_forward",  # 8 s
+    "tests/test_pointnet2.py::test_training_mode_equals_the_reference",  # 27 s
+    "tests/test_port_great.py::test_a_batch_gives_each_sample_its_own_output",  # 6 s
+    "tests/test_port_great.py::test_output_seeds_and_untouched_inputs",  # 13 s
+    "tests/test_port_great.py::test_reference_state_dict_names_and_shapes",  # 5 s
+    "tests/test_port_iagnet.py::test_a_batch_gives_each_sample_its_own_output",  # 10 s
+    "tests/test_port_iagnet.py::test_checkpoint_round_trip_through_the_public_loader",  # 6 s
+    "tests/test_port_pointrefer.py::test_state_dict_names_and_shapes_are_the_reference",  # 5 s
+    "tests/test_ports_cli.py::test_port_checkpoint_eval_predict_roundtrip",  # 49 s
+    "tests/test_readme_example.py::test_readme_model_example_evaluates",  # 6 s
+    "tests/test_security.py::test_a_planted_resume_snapshot_is_refused_and_does_not_run",  # 6 s
+    "tests/test_security.py::test_image_bombs_are_refused_before_decoding",  # 8 s
+    "tests/test_security.py::test_read_image_checks_pixels_before_decoding",  # 5 s
+    "tests/test_security.py::test_the_operator_allows_folders_and_code_explicitly",  # 12 s
+    "tests/test_serve.py::test_the_page_opens_while_a_model_loads_and_its_pane_says_so",  # 5 s
+})
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module's tests: on a shared 2-core machine two threads spin against other
+    jobs (about 5x slower). Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _slow_key(item: pytest.Item) -> tuple[str, str]:
+    """(file, file::function) of a test, relative to the repository, without its parameters."""
+    nodeid = item.nodeid.split("[", 1)[0]
+    return nodeid.split("::", 1)[0], nodeid
+
+
+def _stale(root: Path) -> list[str]:
+    """The SLOW entries whose file, or whose test in that file, no longer exists (read with ast, not collected)."""
+    stale = []
+    for entry in sorted(SLOW):
+        file, *names = entry.split("::")
+        path = root / file
+        if not path.is_file():
+            stale.append(entry)
+            continue
+        scope: list[ast.stmt] = ast.parse(path.read_text(encoding="utf-8")).body
+        for name in names:
+            found = [n for n in scope if isinstance(n, (ast.FunctionDef, ast.ClassDef)) and n.name == name]
+            if not found:
+                stale.append(entry)
+                break
+            scope = found[0].body
+    return stale
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    stale = _stale(config.rootpath)
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py SLOW names tests that no longer exist: {stale}")
+    for item in items:
+        if E2E_DIR in Path(item.path).parents:
+            item.add_marker(pytest.mark.e2e)
+        file, function = _slow_key(item)
+        if file in SLOW or function in SLOW:
+            item.add_marker(pytest.mark.slow)
