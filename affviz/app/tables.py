@@ -313,7 +313,6 @@ class MetricsPanel:
         tables = self.s.app.tables
         models = [m for m in models if tables.rows(m, split)]
         with self._lock:
-            self.table_md.content = self._tables_md(models, split) or "No model answered any task of this split."
             groups = tables.groups(models, split)
             self._groups = {g.label: g for g in groups}
             # Programmatic: the pick's callback ignores these (see Tab.guarded).
@@ -327,7 +326,9 @@ class MetricsPanel:
                 for m in models:
                     self._add_histogram(m, split)
             self.hist_folder.visible = bool(models)
-        self.s.sort_options_changed(tables.sort_options())
+            # The tables last: when they appear, the row picker, the ranges and the sorts are all in place.
+            self.s.sort_options_changed(tables.sort_options())
+            self.table_md.content = self._tables_md(models, split) or "No model answered any task of this split."
 
     def _add_histogram(self, model: str, split: str) -> None:
         tables = self.s.app.tables
