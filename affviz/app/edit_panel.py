@@ -256,10 +256,7 @@ class EditPanel:
         if not self.enabled:
             self.enabled = True
             self.tools.start()
-        self._set_toggle(True)
-        self.tools_folder.visible = True
-        for c in self._commands:
-            c.disabled = False
+        self._show_tools(True)
         self.refresh_lists()
         self.changed()
         return True
@@ -270,11 +267,15 @@ class EditPanel:
         self.ctl.close()
         self.enabled = False
         self.tools.stop()
-        self._set_toggle(False)
-        self.tools_folder.visible = False
-        for c in self._commands:
-            c.disabled = True
+        self._show_tools(False)
         self.changed()
+
+    def _show_tools(self, on: bool) -> None:
+        """The toggle, the tools folder and the editing hotkeys follow whether editing is on."""
+        self._set_toggle(on)
+        self.tools_folder.visible = on
+        for c in self._commands:
+            c.disabled = not on
 
     def _open_current(self) -> None:
         from affviz.app.panes import normalise
