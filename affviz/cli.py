@@ -1,5 +1,5 @@
 """The ``affviz`` command: ``serve``, ``info``, ``eval``, ``predict``, ``models``, ``train``, ``build-demo``,
-``journal``, ``bench``."""
+``journal``, ``bench``, ``simulate``."""
 from __future__ import annotations
 
 import argparse
@@ -145,6 +145,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from affviz.models.training import main as train_main
 
     rest = args.args[1:] if args.args[:1] == ["--"] else args.args
+    if rest[:1] and rest[0] in ("maal", "where2act-critic"):   # actionability models train on interactions
+        from affviz.articulated.training import main as train_actionability_main
+
+        return train_actionability_main(rest)
     return train_main(rest)
 
 
@@ -161,6 +165,36 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model,
                  token=args.token, allow_add_model=args.allow_add_model or (),
                  allow_model_code=args.allow_model_code, text_encoder=args.text_encoder)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from affviz.articulated.record import check_primitive
+
+    check_primitive(args.primitive)    # before the dataset is opened: a typo reads and writes nothing
+    import warnings
+
+    from affviz.articulated.actionability import write_actionability
+    from affviz.articulated.dataset import ArticulatedDataset
+    from affviz.articulated.record import simulate
+
+    ds = ArticulatedDataset(args.path)
+    with warnings.catch_warnings():   # a torn line's warning reads as the CLI's other messages
+        warnings.showwarning = lambda message, *_a, **_k: print(f"affviz: warning: {message}", file=sys.stderr)
+        rep = simulate(ds, args.primitive, trials=args.trials, workers=args.workers, seed=args.seed,
+                       objects=args.object, move_steps=args.move_steps, settle_steps=args.settle_steps)
+        print(f"affviz: recorded {rep.recorded} {rep.primitive} trials ({rep.successes} succeeded) in "
+              f"{rep.seconds:.1f} s ({rep.trials_per_second:.1f} trials/s, {args.workers} worker(s)); {rep.already} "
+              "were recorded before", file=sys.stderr)
+        for object_id in args.object or ds.ids:
+            if any(r.get("valid") for r in ds.records(object_id, args.primitive)):
+                m = write_actionability(ds, object_id, args.primitive)
+                print(f"affviz: wrote {m.path} ({m.trials} valid trials)", file=sys.stderr)
+    if rep.failed:
+        first = rep.failed[0]
+        print(f"affviz: error: {len(rep.failed)} trial(s) failed and were not recorded (first: object {first[0]} "
+              f"trial {first[1]}: {first[2]}) — run the same command again to retry them", file=sys.stderr)
+        return 1
+    return 0
 
 
 FORMAT_HELP = "laso, piad, piadv2, affordancenet or affviz (default: sniffed from the layout)"
@@ -234,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--plot", type=Path, default=Path("noise_sweep.png"),
                    help="PNG of the noise sweep (default: noise_sweep.png)")
     e.add_argument("--format", default=None, help=FORMAT_HELP)
+    e.add_argument("--task", choices=("grounding", "actionability"), default="grounding",
+                   help="actionability: MAAL's F-score and sample-success on an articulated dataset (its own "
+                        "options: `affviz eval --task actionability --help`)")
     _add_text_encoder(e)
     e.set_defaults(func=_cmd_eval)
 
@@ -249,8 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_text_encoder(r)
     r.set_defaults(func=_cmd_predict)
 
-    t = sub.add_parser("train", add_help=False, help="train a default model (default-text or default-image); "
-                                                     "`affviz train --help` lists its options")
+    t = sub.add_parser("train", add_help=False, help="train a default model (default-text or default-image), or "
+                                                     "an actionability model (maal, where2act-critic); `affviz train "
+                                                     "NAME --help` lists its options")
     t.add_argument("args", nargs=argparse.REMAINDER)
     t.set_defaults(func=_cmd_train)
 
@@ -280,14 +318,37 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.add_argument("--quick", action="store_true", help="fewer repeats and smaller fixtures")
     b.set_defaults(func=_cmd_bench)
+
+    sm = sub.add_parser("simulate", help="record Where2Act trials of one primitive on an articulated dataset in "
+                                         "SAPIEN, and the actionability label they give; a stopped run resumes")
+    sm.add_argument("path", type=Path, help="a folder of PartNet-Mobility object folders")
+    sm.add_argument("--primitive", required=True,
+                    help="pushing, pushing-up, pushing-left, pulling, pulling-up or pulling-left")
+    sm.add_argument("--trials", type=int, default=100, help="trials per object, recorded ones included (default 100)")
+    sm.add_argument("--workers", type=int, default=1, help="processes that simulate (default 1)")
+    sm.add_argument("--seed", type=int, default=0, help="the run's seed; trial k of an object is drawn from it")
+    sm.add_argument("--object", action="append", default=None, metavar="ID", help="only this object (repeatable)")
+    sm.add_argument("--move-steps", type=int, default=300, help="physics steps per gripper move (fewer: faster)")
+    sm.add_argument("--settle-steps", type=int, default=100, help="physics steps to settle after a move")
+    sm.set_defaults(func=_cmd_simulate)
     return p
+
+
+def _actionability_task(rest: list[str]) -> bool:
+    return "--task=actionability" in rest or any(a == "--task" and b == "actionability"
+                                                  for a, b in zip(rest, rest[1:]))
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:  # its options live with the training code
         argv = ["train", "--", *argv[1:]]
-    args = build_parser().parse_args(argv)
+    if argv[:1] == ["eval"] and _actionability_task(argv[1:]):   # its own options (no PATH, --dataset)
+        from affviz.articulated.evaluation import build_eval_parser
+
+        args = build_eval_parser().parse_args(argv[1:])
+    else:
+        args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except AffvizError as exc:

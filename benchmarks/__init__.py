@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
-MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer")
+MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability")
 BENCHMARKS: dict[str, Callable[..., list[Result]]] = {}
 
 

@@ -13,6 +13,10 @@ from matplotlib import colormaps
 
 # The perceptually ordered maps the viewer offers (names as in matplotlib).
 MAPS = ("viridis", "inferno")
+# The difference map (prediction − GT): blue-white-red, white at 0. Not RdBu_r: its ends are dark enough to read as
+# text in a pane (max channel < 110) and they hide the points' shading.
+DIVERGING = "bwr"
+TABLED = (*MAPS, DIVERGING)
 N = 256
 PER_LINE = 12  # hex entries per source line
 OUT = pathlib.Path(__file__).resolve().parent.parent / "affviz" / "core" / "_colormap_tables.py"
@@ -26,14 +30,14 @@ def table(name: str) -> np.ndarray:
 
 def source() -> str:
     lines = [
-        f'"""matplotlib {matplotlib.__version__}\'s {", ".join(MAPS)} as {N}-entry RGB tables, 0..255 (6-digit hex).',
+        f'"""matplotlib {matplotlib.__version__}\'s {", ".join(TABLED)} as {N}-entry RGB tables, 0..255 (6-digit hex).',
         "",
         "Written by scripts/make_colormap_tables.py: do not edit by hand.",
         '"""',
         "",
         "TABLES: dict[str, str] = {",
     ]
-    for name in MAPS:
+    for name in TABLED:
         entries = [bytes(rgb).hex() for rgb in table(name)]
         lines.append(f'    "{name}": (')
         for i in range(0, N, PER_LINE):

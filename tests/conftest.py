@@ -1,9 +1,9 @@
-"""Test markers: ``e2e`` for every browser test (all of tests/e2e), ``slow`` for the tests listed in ``SLOW``.
+"""Test markers: ``e2e`` for every browser test (all of tests/e2e), ``slow`` for those and the tests in ``SLOW``.
 
-The fast loop is ``python -m pytest -m "not slow and not e2e"``; CI runs everything. ``SLOW`` is kept here, not as
-decorators, so that one file says what the fast loop leaves out. Each entry was measured with ``--durations=0`` and
-its CPU time (wall times on the shared 2-core machine were inflated 3-6x by load): a test of 5 s of CPU or more,
-about 10 s of wall time under load, is slow; that cut keeps the fast loop near two minutes.
+The fast loop is ``python -m pytest -m "not slow"``, about two minutes on two cores; CI runs everything. ``SLOW`` is
+kept here, not as decorators, so that one file says what the fast loop leaves out. Each entry was measured with
+``--durations``: a test whose slowest case takes 2 s of wall time or more on the shared 2-core machine (under the
+load of other jobs) is slow. The comments give the CPU seconds of the first entries, the wall seconds of the rest.
 
 An entry names a test function (``file::function`` or ``file::Class::function``, parameters left out) or a whole
 file; an entry whose file or function no longer exists fails the run (checked by reading the file), so the list
@@ -43,7 +43,6 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_pointnet2.py::test_seeded_like_the_reference_three_draws_per_forward",  # 8 s
     "tests/test_pointnet2.py::test_training_mode_equals_the_reference",  # 27 s
     "tests/test_port_great.py::test_a_batch_gives_each_sample_its_own_output",  # 6 s
-    "tests/test_port_great.py::test_output_seeds_and_untouched_inputs",  # 13 s
     "tests/test_port_great.py::test_reference_state_dict_names_and_shapes",  # 5 s
     "tests/test_port_iagnet.py::test_a_batch_gives_each_sample_its_own_output",  # 10 s
     "tests/test_port_iagnet.py::test_checkpoint_round_trip_through_the_public_loader",  # 6 s
@@ -55,6 +54,46 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_security.py::test_read_image_checks_pixels_before_decoding",  # 5 s
     "tests/test_security.py::test_the_operator_allows_folders_and_code_explicitly",  # 12 s
     "tests/test_serve.py::test_the_page_opens_while_a_model_loads_and_its_pane_says_so",  # 5 s
+    # Wall seconds of the slowest case under load (the cut at 2 s), measured 2026-12-17 evening.
+    "tests/test_format_partnet.py::test_affviz_info_runs_on_the_demo_without_loading_physics",  # 4 s
+    "tests/test_articulated_record.py::test_a_killed_run_resumes_to_the_records_of_an_unstopped_parallel_one",  # 30 s
+    "tests/test_articulated_record.py::test_simulated_trials_read_back_identically_and_a_rerun_adds_nothing",  # 15 s
+    "tests/test_articulated_record.py::test_a_second_run_of_the_same_primitive_is_refused_while_one_records",  # 5 s
+    "tests/test_articulated_record.py::test_an_unknown_primitive_is_a_clear_error_and_writes_nothing",  # 6 s
+    "tests/test_articulated_dataset.py::test_opening_a_dataset_and_sampling_loads_no_physics",  # 4 s
+    "tests/test_default_models.py::test_text_encoder_matches_transformers",  # 5 s
+    "tests/test_edit_crash.py::test_sigkill_during_a_burst_of_strokes_loses_no_acknowledged_stroke",  # 4 s
+    "tests/test_eval.py::test_eval_json_matches_hand_computation",  # 3 s
+    "tests/test_eval.py::test_eval_table_prints_auc_and_aiou_times_100",  # 3 s
+    "tests/test_eval.py::test_train_command_reaches_the_training_options",  # 3 s
+    "tests/test_eval.py::test_unknown_model_is_a_clear_error",  # 3 s
+    "tests/test_eval_protocol.py::test_bad_saved_predictions_are_skipped_with_the_file_named",  # 3 s
+    "tests/test_eval_protocol.py::test_predict_refuses_a_folder_that_is_not_its_own",  # 5 s
+    "tests/test_eval_protocol.py::test_saved_predictions_give_hand_computed_tables",  # 4 s
+    "tests/test_examples.py::test_01_open_a_dataset",  # 2 s
+    "tests/test_examples.py::test_03_write_a_plugin_model",  # 4 s
+    "tests/test_examples.py::test_04_batch_correct_labels",  # 5 s
+    "tests/test_format_native.py::test_optional_ply_pcd_npz_and_text_points",  # 3 s
+    "tests/test_metrics.py::test_matches_reference_on_random_inputs",  # 4 s
+    "tests/test_nothing_lost.py::test_laso_files_are_never_torn_by_sigkill",  # 3 s
+    "tests/test_pointnet2.py::test_fps_equals_the_reference_loop",  # 6 s
+    "tests/test_port_great.py::test_ddp_checkpoint_round_trip_through_the_public_loader",  # 6 s
+    "tests/test_port_great.py::test_registry_lists_the_ports_without_importing_transformers",  # 3 s
+    "tests/test_port_iagnet.py::test_forward_does_not_scale_the_callers_boxes",  # 3 s
+    "tests/test_port_iagnet.py::test_fps_starts_are_the_reference_draws_after_manual_seed",  # 3 s
+    "tests/test_port_pointrefer.py::test_checkpoint_round_trip_is_bitwise",  # 2 s
+    "tests/test_port_pointrefer.py::test_forward_equals_the_restated_reference",  # 6 s
+    "tests/test_port_pointrefer.py::test_importing_the_port_does_not_import_transformers",  # 4 s
+    "tests/test_port_pointrefer.py::test_padding_tokens_reach_the_gpb_but_not_the_decoder_average",  # 3 s
+    "tests/test_port_pointrefer.py::test_predict_draws_the_starts_as_the_reference_after_seed_torch",  # 2 s
+    "tests/test_port_pointrefer.py::test_threads_share_one_model",  # 5 s
+    "tests/test_ports_cli.py::test_missing_text_encoder_says_what_to_place_where",  # 4 s
+    "tests/test_security.py::test_a_token_set_by_the_operator_is_needed_on_loopback_too",  # 2 s
+    "tests/test_security.py::test_a_websocket_from_another_origin_gets_nothing",  # 3 s
+    "tests/test_security.py::test_beyond_loopback_the_page_and_websocket_need_the_token",  # 6 s
+    "tests/test_security.py::test_names_reach_the_markdown_escaped",  # 8 s
+    "tests/test_serve.py::test_serve_prints_url_serves_page_and_stops_on_ctrl_c",  # 2 s
+    "tests/test_trust_store.py::test_temp_files_of_a_live_writer_are_left_alone",  # 3 s
 })
 
 
@@ -100,8 +139,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if stale:
         raise pytest.UsageError(f"tests/conftest.py SLOW names tests that no longer exist: {stale}")
     for item in items:
-        if E2E_DIR in Path(item.path).parents:
-            item.add_marker(pytest.mark.e2e)
         file, function = _slow_key(item)
-        if file in SLOW or function in SLOW:
+        e2e = E2E_DIR in Path(item.path).parents
+        if e2e:
+            item.add_marker(pytest.mark.e2e)
+        if e2e or file in SLOW or function in SLOW:
             item.add_marker(pytest.mark.slow)

@@ -22,12 +22,15 @@ LIBRARY = ("core", "store", "formats", "models", "evaluation.py", "demo", "paths
 LAYER = {
     "server": 9,                                     # the viser app: one server, shared dataset and models
     "tab": 8,                                        # one browser tab
-    "edit_panel": 7, "tables": 7, "urlstate": 7,     # the tab's parts
+    "edit_panel": 7, "ask_panel": 7, "metrics_panel": 7, "export": 7, "urlstate": 7,   # the tab's parts
+    "parts_panel": 7,                                # the tab's Parts folder (articulated samples)
     "edit_tools": 6, "edit_saving": 6,               # the edit panel's parts
+    "tables": 6,                                     # the dataset metrics, computed (the metrics panel draws them)
     "edit_host": 5,                                  # the edit panel's door to its tab (protocols)
     "edit_geometry": 5,                              # the edit tools' hit mesh and outlines (no viser)
     "panes": 4,                                      # drawing the panes (the edit tools draw in its frame)
     "layout": 3, "legends": 3,                       # the panes' parts
+    "posing": 3,                                     # an articulated sample posed (no viser)
     "edit_controller": 2,                            # editing without viser
     "executor": 1, "text": 1, "access": 1, "brush_cursor": 1, "viser_patches": 1,   # leaves: no app imports
     "__init__": 0,

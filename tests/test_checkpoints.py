@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from affviz.core.errors import FormatError
-from affviz.models.checkpoints import TRUST_ENV_VAR, fix_reference_keys, load_reference_weights, read_checkpoint
+from affviz.models.checkpoints import TRUST_ENV_VAR, fix_reference_keys, load_weights, read_checkpoint
 from affviz.models.registry import ModelError
 
 
@@ -83,7 +83,8 @@ def test_strict_load_and_an_unchanged_caller_dict():
     sd = state()
     before = dict(sd)
     net = Net()
-    load_reference_weights(net, sd, file="x.pt", model="Net")
+    assert load_weights(net, sd, file="x.pt", model="Net") is net
+    assert not net.training and not any(p.requires_grad for p in net.parameters())  # ready for inference
     assert torch.equal(net.a.weight, sd["a.weight"])
     assert sd == before and list(sd) == list(before)
 
@@ -97,7 +98,7 @@ def test_mismatches_are_listed_with_counts_file_and_model():
         sd[f"junk.{i}"] = torch.zeros(1)
     keys = list(sd)
     with pytest.raises(ModelError) as e:
-        load_reference_weights(Net(), sd, file="ckpt/best.pt", model="PointRefer")
+        load_weights(Net(), sd, file="ckpt/best.pt", model="PointRefer")
     msg = str(e.value)
     assert "ckpt/best.pt" in msg and "PointRefer" in msg
     assert "1 missing keys: a.bias" in msg
@@ -106,5 +107,25 @@ def test_mismatches_are_listed_with_counts_file_and_model():
     assert "is this a checkpoint of PointRefer" in e.value.fix
     assert list(sd) == keys  # not changed
     with pytest.raises(ModelError) as e:
-        load_reference_weights(Net(), {"a.weight": torch.zeros(3, 2)}, file=None, model="M", fix="do this")
+        load_weights(Net(), {"a.weight": torch.zeros(3, 2)}, file=None, model="M", fix="do this")
     assert e.value.fix == "do this"
+
+
+def test_weights_go_into_a_network_in_one_place():
+    """Every ``load_state_dict`` call in the library is :func:`load_weights`' own, except training's resume (its own
+    snapshot, into the network it is still training) and the slow test-only reference sharing weights."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "affviz"
+    allowed = {"models/checkpoints.py": 1,
+               "models/training.py": 2,               # resume: the network and its optimizer
+               "models/_reference_pointnet2.py": 2}   # BenchmarkPair: the fast layers' weights into the reference
+    calls: dict[str, int] = {}
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        n = sum(isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                and node.func.attr == "load_state_dict" for node in ast.walk(tree))
+        if n:
+            calls[path.relative_to(root).as_posix()] = n
+    assert calls == allowed, "load weights with affviz.models.checkpoints.load_weights"

@@ -1,4 +1,5 @@
-"""Colour maps: viridis and inferno equal matplotlib's (every table entry, and the value → entry rule)."""
+"""Colour maps: viridis, inferno and the difference map (bwr) equal matplotlib's (every table entry, and the value
+→ entry rule); grey-red is the field's own ramp (IAG-Net's figures: grey 190 → red)."""
 from __future__ import annotations
 
 import runpy
@@ -36,6 +37,24 @@ def test_the_stored_tables_are_what_the_script_writes():
     assert set(script["MAPS"]) == set(MATPLOTLIB_MAPS) and set(cm.COLORMAPS) >= set(MATPLOTLIB_MAPS)
     for name in MATPLOTLIB_MAPS:
         np.testing.assert_array_equal(cm.colorize(np.arange(256) / 256, name), script["table"](name))
+    assert script["DIVERGING"] == cm.DIVERGING_MAP == "bwr"
+    np.testing.assert_array_equal(cm.diverging(np.arange(256) / 128 - 1), script["table"]("bwr"))
+
+
+def test_the_difference_map_is_matplotlibs_blue_white_red():
+    """prediction − GT in [-span, span] → bwr over [0, 1]: blue below 0, near-white at 0, red above."""
+    rng = np.random.default_rng(0)
+    diffs = np.concatenate([rng.uniform(-1, 1, 5000), [-1.0, 0.0, 1.0, -1e-9, 1e-9]])
+    theirs = mpl_colormaps["bwr"]((diffs + 1) / 2)[:, :3]
+    assert np.abs(cm.diverging(diffs).astype(np.float64) / 255.0 - theirs).max() <= 1 / 255
+    for span in (0.25, 2.0):
+        np.testing.assert_array_equal(cm.diverging(diffs * span, span=span), cm.diverging(diffs))
+    low, zero, high = cm.diverging(np.array([-1.0, 0.0, 1.0])).astype(int)
+    assert low[2] > low[0] + 50 and high[0] > high[2] + 50 and zero.min() >= 240
+    bar = cm.colorbar("", width=256, height=2, diverging_map=True).astype(np.float64) / 255.0
+    assert bar.shape == (2, 256, 3)
+    assert np.abs(bar[0] - mpl_colormaps["bwr"](np.linspace(0, 1, 256))[:, :3]).max() <= 1 / 255
+    assert cm.DIVERGING_MAP not in cm.COLORMAPS   # offered for differences only, not in the scores' list
 
 
 def test_out_of_range_and_nan_are_clipped_to_the_ends():

@@ -60,6 +60,31 @@ def test_weights_ship_with_a_model_card(name):
     assert "affviz train" in text and "AUC" in text
 
 
+@pytest.mark.parametrize("name", ["default-text", "default-image"])
+def test_weights_that_do_not_fit_are_listed_key_by_key(tmp_path, name):
+    """The default models load through the same strict loader as the reference ports: the error lists the missing,
+    unexpected and mis-shaped keys, names the file, and says how to retrain."""
+    from affviz.core.errors import AffvizError
+
+    ckpt = torch.load(MODEL_WEIGHTS / f"{name}.pt", map_location="cpu", weights_only=True)
+    weights = ckpt["model"]
+    dropped = next(iter(weights))
+    del weights[dropped]
+    weights["extra.weight"] = torch.zeros(1)
+    resized = next(k for k, v in weights.items() if v.dim() == 2 and k != "extra.weight")
+    weights[resized] = torch.zeros(weights[resized].shape[0] + 1, weights[resized].shape[1])
+    bad = tmp_path / "bad.pt"
+    torch.save(ckpt, bad)
+    with pytest.raises(AffvizError) as e:
+        create_model(name, checkpoint=bad)
+    msg = str(e.value)
+    assert str(bad) in msg and name in msg
+    assert f"1 missing keys: {dropped}" in msg
+    assert "1 unexpected keys: extra.weight" in msg
+    assert f"1 shape mismatches: {resized} " in msg
+    assert e.value.fix == f"retrain them with 'affviz train {name}'"
+
+
 @pytest.fixture(scope="module")
 def text_model():
     return create_model("default-text")

@@ -57,7 +57,7 @@ def test_slow_list_names_existing_tests():
     assert conftest.SLOW and not conftest._stale(TESTS.parent)
 
 
-def test_browser_tests_are_marked_e2e_and_the_listed_ones_slow():
+def test_browser_tests_are_marked_e2e_and_slow_and_the_listed_ones_slow():
     class Item:
         def __init__(self, path: Path, nodeid: str):
             self.path, self.nodeid, self.marks = path, nodeid, []
@@ -70,4 +70,4 @@ def test_browser_tests_are_marked_e2e_and_the_listed_ones_slow():
              Item(TESTS.parent / slow.split("::")[0], slow + "[a-parameter]"),
              Item(TESTS / "test_store.py", "tests/test_store.py::test_anything")]
     conftest.pytest_collection_modifyitems(SimpleNamespace(rootpath=TESTS.parent), items)
-    assert [i.marks for i in items] == [["e2e"], ["slow"], []]
+    assert [i.marks for i in items] == [["e2e", "slow"], ["slow"], []]   # `-m "not slow"` is the fast loop

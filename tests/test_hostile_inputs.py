@@ -159,9 +159,9 @@ def serve_every_sample(ds) -> None:
         def show(sid: str) -> None:
             session.ids, session.index = [sid], 0
             session.show_sample()
-            for option in list(session.images.options):
-                session.images.value = option
-                session.on_pick_image()
+            for option in list(session.ask.images.options):
+                session.ask.images.value = option
+                session.ask.on_pick_image()
 
         for sid in ds.ids:
             session.guarded(lambda sid=sid: show(sid))()

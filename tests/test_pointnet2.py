@@ -9,11 +9,12 @@ import torch
 
 from affviz.models import pointnet2 as P
 from affviz.models._reference_pointnet2 import (RefFeaturePropagation, RefPointNet2Decoder, RefPointNet2Encoder,
-                                                RefSetAbstractionMsg, randomize_batchnorm, ref_farthest_point_sample,
-                                                ref_index_points, ref_query_ball_point, ref_square_distance)
+                                                RefSetAbstractionMsg, ref_farthest_point_sample, ref_index_points,
+                                                ref_query_ball_point, ref_square_distance)
 from affviz.models.pointnet2 import (FeaturePropagation, PointNet2Decoder, PointNet2Encoder, SetAbstractionMsg,
                                      ball_query, farthest_point_sample, index_points, square_distance,
                                      three_nn_interpolate)
+from affviz.models.reference import randomise_batchnorm
 
 ATOL = 1e-5
 
@@ -42,7 +43,7 @@ def pair(fast, ref, seed=0):
     with torch.no_grad():
         for p in fast.parameters():
             p.copy_(torch.rand(p.shape, generator=g) * 0.6 - 0.3 if p.dim() == 1 else p)  # biases too
-    randomize_batchnorm(fast, torch.Generator().manual_seed(seed))
+    randomise_batchnorm(fast, torch.Generator().manual_seed(seed))
     ref.load_state_dict(fast.state_dict(), strict=True)
     return fast.eval(), ref.eval()
 

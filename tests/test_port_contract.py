@@ -1,7 +1,7 @@
 """The contract every registered model keeps (timm's test_models.py style), parametrised over the registry.
 
 For each model of ``list_models()``: ``predict`` returns (N,) float32 scores, finite, in [0, 1], for the stored
-point count and another one, without CUDA; the same seed gives the same output and another seed another one (the
+point count, fewer and more, without CUDA; the same seed gives the same output and another seed another one (the
 seed reaches the point sampling); the caller's points, image, boxes and knowledge are left as they were; the global
 random generators (numpy, torch, ``random``) are not touched. Ports are built
 with random weights from a config (RoBERTa from a tiny config folder): nothing is downloaded. A model added to the
@@ -136,7 +136,7 @@ def check_untouched(model):
 
 
 @pytest.mark.slow      # building and running the five models: minutes on a 2-core machine
-@pytest.mark.parametrize("n", [2048, 1000])
+@pytest.mark.parametrize("n", [2048, 1000, 3000])  # as the networks run, fewer (tiled), more (a seeded subset)
 def test_scores_shape_range_and_seed(model, n):
     check_scores(model, n)
 

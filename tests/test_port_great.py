@@ -1,9 +1,9 @@
 """The GREAT port (affviz.models.great): reference state-dict names, a DDP-saved checkpoint round trip through the
-public loader (``module.`` keys, an old ``position_ids`` buffer), knowledge handling, seeds, untouched inputs.
+public loader (``module.`` keys, an old ``position_ids`` buffer), knowledge handling; the contract every model
+keeps (shape, range, seeds, untouched inputs and generators) is tests/test_port_contract.py.
 RoBERTa is a 1-layer config written by ``write_roberta_folder`` (the port reads the hidden size from it)."""
 from __future__ import annotations
 
-import copy
 import subprocess
 import sys
 
@@ -147,20 +147,11 @@ def test_wrong_checkpoint_names_the_keys(model, roberta, tmp_path):
     assert "decoder.head.weight" in msg and "bad.pt" in msg
 
 
-def test_output_seeds_and_untouched_inputs(model, query, monkeypatch):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # nothing may need CUDA
+# Output shape, range, seeds, other point counts, untouched inputs and global generators:
+# tests/test_port_contract.py (every registered model).
+def test_the_knowledge_changes_the_output_and_a_raw_line_is_accepted(model, query):
     points, image, knowledge = query
-    keep = (points.copy(), image.copy(), copy.deepcopy(knowledge))
-    rng_state = torch.get_rng_state()
     a = model.predict(points, image=image, knowledge=knowledge, seed=0)
-    b = model.predict(points, image=image, knowledge=knowledge, seed=0)
-    c = model.predict(points, image=image, knowledge=knowledge, seed=1)
-    assert a.shape == (2048,) and a.dtype == np.float32
-    assert np.isfinite(a).all() and a.min() >= 0.0 and a.max() <= 1.0
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
-    assert np.array_equal(points, keep[0]) and np.array_equal(image, keep[1]) and knowledge == keep[2]
-    assert torch.equal(torch.get_rng_state(), rng_state)
-    # The knowledge changes the output (both texts are read), and the raw hk line is accepted as well.
     other = dict(knowledge, object="the rim of the mug.")
     assert not np.array_equal(a, model.predict(points, image=image, knowledge=other, seed=0))
     line = dict(knowledge, human=",".join(knowledge["human"]))

@@ -131,7 +131,8 @@ def test_wrong_checkpoint_names_the_keys(model, tmp_path):
     assert "bad.pt" in msg
 
 
-# Output shape, range, seeds, untouched inputs and global generators: tests/test_port_contract.py (every model).
+# Output shape, range, seeds, other point counts, untouched inputs and global generators:
+# tests/test_port_contract.py (every registered model).
 
 
 def test_forward_does_not_scale_the_callers_boxes(model, query):
@@ -206,14 +207,6 @@ def test_image_and_points_preprocessing():
     np.testing.assert_array_equal(xyz[0].numpy(), (c / np.linalg.norm(c, axis=1).max()).T.astype(np.float32))
     with pytest.raises(AffvizError, match="coincide"):
         reference_points(np.ones((2048, 3), np.float32))
-
-
-@pytest.mark.parametrize("n", [700, 3000])
-def test_other_point_counts_are_resampled(model, query, n):
-    _, image, boxes = query
-    pts = np.random.default_rng(n).normal(size=(n, 3)).astype(np.float32)
-    out = model.predict(pts, image=image, boxes=boxes, seed=0)
-    assert out.shape == (n,) and np.isfinite(out).all()
 
 
 def test_predict_affordance_and_missing_inputs(model, query):

@@ -18,9 +18,9 @@ import torch.nn.functional as F
 
 from affviz.benchmarks.fixtures import write_roberta_folder
 from affviz.core.errors import AffvizError
-from affviz.models._reference_pointnet2 import RefPointNet2Decoder, RefPointNet2Encoder, randomize_batchnorm
+from affviz.models._reference_pointnet2 import RefPointNet2Decoder, RefPointNet2Encoder
 from affviz.models.pointrefer import PointRefer, PointReferModel
-from affviz.models.reference import pc_normalize
+from affviz.models.reference import pc_normalize, randomise_batchnorm
 from affviz.models.registry import ModelError, create_model, list_models
 from affviz.models.roberta import ENV_VAR
 
@@ -39,7 +39,7 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model(folder):
     m = PointReferModel.random(folder, seed=0)
-    randomize_batchnorm(m.net, torch.Generator().manual_seed(1))
+    randomise_batchnorm(m.net, torch.Generator().manual_seed(1))
     return m
 
 
@@ -285,19 +285,12 @@ def test_env_var_names_the_folder(folder, ckpt, monkeypatch, points):
 
 
 # -------------------------------------------------------------------------------------------- behaviour
-def test_seeds_shapes_range_and_the_callers_array(model, points):
-    before = points.copy()
+# Output shape, range, seeds, other point counts, untouched inputs and global generators:
+# tests/test_port_contract.py (every registered model).
+def test_the_question_is_read_and_scale_does_not_matter(model, points):
     a = model.predict(points, text=QUESTION, seed=0)
-    assert a.dtype == np.float32 and a.shape == (2048,)
-    assert np.all((a >= 0) & (a <= 1)) and a.std() > 0
-    assert np.array_equal(a, model.predict(points, text=QUESTION, seed=0))
-    assert not np.array_equal(a, model.predict(points, text=QUESTION, seed=1))
+    assert a.std() > 0
     assert not np.array_equal(a, model.predict(points, text="Where can I sit?", seed=0))
-    assert np.array_equal(points, before)
-    for n in (700, 3000):
-        out = model.predict(points[:n] if n < 2048 else np.concatenate([points, points[:n - 2048] + 0.01]),
-                            text=QUESTION, seed=4)
-        assert out.shape == (n,) and out.dtype == np.float32
     # Scale and translation do not matter (pc_normalize), float64 input is accepted.
     b = model.predict(points.astype(np.float64) * 2.0, text=QUESTION, seed=0)
     np.testing.assert_allclose(a, b, atol=1e-5)

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -61,10 +62,39 @@ def connect(srv: ServeProcess, **kw) -> RawClient:
     return c
 
 
+def wait_until(condition: Callable[[], bool], said: Callable[[], str]) -> None:
+    """Poll ``condition`` until it holds; after ``HANG_S`` (a hang guard, not a timing check) fail with ``said()``."""
+    deadline = time.monotonic() + HANG_S
+    while not condition():
+        assert time.monotonic() < deadline, said()
+        time.sleep(0.05)
+
+
+def markdown_of(m: dict) -> str:
+    """The markdown text a message creates or sets ("" for any other message)."""
+    if m.get("type") == "GuiMarkdownMessage":
+        return str((m.get("props") or {}).get("_markdown", ""))
+    if m.get("type") == "GuiUpdateMessage":
+        return str((m.get("updates") or {}).get("_markdown", ""))
+    return ""
+
+
+def wait_for_markdown(c: RawClient, *words: str) -> str:
+    """The first markdown text the server sent (so far, or before ``HANG_S``: a hang guard) holding all ``words``."""
+    return markdown_of(c.wait_for(lambda m: all(w in markdown_of(m) for w in words), timeout=HANG_S))
+
+
+def wait_for_tab(c: RawClient) -> None:
+    """Until the tab has drawn its first sample (its facts say "labelled:"): it does so last, after every widget's
+    callback is in place, so a click sent from here on is heard (a widget is sent before its callback is set)."""
+    wait_for_markdown(c, "labelled:")
+
+
 def add_model_from_page(c: RawClient, choice: str, text: str) -> None:
+    wait_for_tab(c)
+    # One connection's messages are applied in order: the values are set before the click is handled.
     c.set_value(c.widget("GuiDropdownMessage", "Model"), choice)   # a raw client may send any value
     c.set_value(c.widget("GuiTextMessage", "Checkpoint / folder"), text)
-    time.sleep(1.0)   # the server applies the values before the click (a loaded machine is slow)
     c.click(c.widget("GuiButtonMessage", "Add model"))
 
 
@@ -98,7 +128,7 @@ def test_add_a_model_from_the_page_runs_no_code_and_tells_nothing_about_paths(pl
     n = len(c.notifications())
     add_model_from_page(c, FROM_TEXT, "os:abort")
     title, body = next_notification(c, n)
-    time.sleep(1.0)
+    assert refusal(srv) == 0, srv.output[-2000:]   # a new websocket still opens: the server did not abort
     assert srv.alive(), srv.output[-2000:]
     assert title.startswith("Cannot") and "off on this server" in body and "--allow-model-code" in body, body
     # Paths: a file that exists, one that does not, a folder — outside any allowed folder all read the same, and
@@ -234,10 +264,8 @@ def test_beyond_loopback_the_page_and_websocket_need_the_token(laso_dir):
     try:
         token = srv.token
         assert token and len(token) >= 32, srv.output
-        deadline = time.monotonic() + HANG_S  # the line after the address; a hang guard
-        while f"http://localhost:{srv.port}/?token={token}" not in srv.output:
-            assert time.monotonic() < deadline, srv.output
-            time.sleep(0.1)
+        wait_until(lambda: f"http://localhost:{srv.port}/?token={token}" in srv.output,   # the line after the address
+                   lambda: srv.output)
         # The websocket: refused without the token or with a wrong one, also from the page's own origin.
         assert refusal(srv) == 403
         assert refusal(srv, token="wrong") == 403
@@ -282,12 +310,12 @@ def test_the_author_field_cannot_impersonate(tmp_path):
     srv = ServeProcess(root, "--model", QUESTION_MODEL)
     try:
         c = connect(srv)
+        wait_for_tab(c)
         c.set_value(c.widget("GuiTextMessage", "Author"), "ana (via 10.9.9.9, tab 99)")
-        time.sleep(0.3)
         c.set_value(c.widget("GuiCheckboxMessage", "Edit labels"), True)
-        time.sleep(1.5)
+        wait_for_markdown(c, "Editing", "as **ana ")           # the status: editing, under the typed name
         c.click(c.widget("GuiButtonMessage", "Smooth"))
-        time.sleep(1.5)
+        wait_for_markdown(c, "Editing", "unsaved change")       # the smoothing is an edit
         c.click(c.widget("GuiButtonMessage", "Save"))
         import affviz
 

@@ -237,7 +237,7 @@ def test_read_only_copy_without_shm_still_shows_journaled_edits(tmp_path):
             with pytest.raises(ReadOnlyError):
                 ro.save_labels(s.id, aff, values)
     finally:
-        subprocess.run(["umount", str(mnt)], check=False)
+        subprocess.run(["umount", "-l", str(mnt)], check=False)   # lazy: a handle still open must not leave it mounted
     assert not (copy / ".affviz" / "journal.sqlite-shm").exists()
     with sqlite3.connect(copy / ".affviz" / "journal.sqlite") as db:
         assert db.execute("SELECT COUNT(*) FROM edits").fetchone()[0] == 1

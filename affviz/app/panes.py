@@ -154,6 +154,7 @@ class Panes:
         self._order: list[str] = []
         self._views: dict[str, View] = {}
         self._points: np.ndarray | None = None
+        self._frame: tuple[np.ndarray, float] = (np.zeros(3), 1.0)   # the shown object's centre and radius
         self._mesh: tuple[np.ndarray, np.ndarray] | None = None
         self._surface: tuple[np.ndarray, np.ndarray] | None = None
         self._handles: dict[str, dict] = {}
@@ -178,6 +179,7 @@ class Panes:
     def set_object(self, points: np.ndarray, mesh: Mesh | None) -> None:
         """A new object: its points (as stored) and optional mesh, both shown in the same normalised pose."""
         centre, radius = centre_radius(points)  # once: this runs on every sample switch (100k points: ~10 ms)
+        self._frame = (centre, radius)
         self._points = ((np.asarray(points) - centre) / radius).astype(np.float32)
         self._mesh = None
         self._surface = None
@@ -185,6 +187,30 @@ class Panes:
             self._mesh = (((np.asarray(mesh.vertices, np.float64) - centre) / radius).astype(np.float32),
                           np.asarray(mesh.faces, np.int32))
         self._sample_version += 1
+
+    def shown(self, points: np.ndarray) -> np.ndarray:
+        """Points in the object's coordinates (as stored) → where the panes draw them (the shown object's frame)."""
+        centre, radius = self._frame
+        return ((np.asarray(points, dtype=np.float64) - centre) / radius).astype(np.float32)
+
+    @_serialised
+    def move_object(self, points: np.ndarray, mesh_vertices: np.ndarray | None = None) -> None:
+        """The same object posed anew (an articulated part moved): the points (as stored, same count and order) and
+        mesh vertices move in every pane, in the frame the object was first shown in (the camera stays); only the
+        positions travel. The far-side surface is dropped (the next draw rebuilds it)."""
+        assert self._points is not None and len(points) == len(self._points)  # the object shown
+        self._points = self.shown(points)
+        if mesh_vertices is not None and self._mesh is not None and mesh_vertices.shape == self._mesh[0].shape:
+            self._mesh = (self.shown(mesh_vertices), self._mesh[1])
+        self._surface = None
+        with self.client.atomic():
+            for h in self._handles.values():
+                if "points" in h:
+                    h["points"].points = self._points
+                if "mesh" in h and self._mesh is not None:
+                    h["mesh"].vertices = self._mesh[0]
+                if "surface" in h:
+                    h.pop("surface").remove()
 
     # --- drawing -----------------------------------------------------------------------------------------
     def colors_of(self, view: View, style: Style) -> np.ndarray:

@@ -22,6 +22,7 @@ from affviz.core.sample import InteractionImage, Sample, Task
 from affviz.formats import Dataset, open_dataset
 from affviz.formats.dataset import OUTSIDE
 from affviz.models.base import GroundingModel
+from affviz.models.registry import ModelSpec
 from affviz.paths import DEMO_DATASET
 
 viser_patches.install()   # before any viser server: messages are queued from threads
@@ -38,7 +39,9 @@ class ModelSlot:
     def __init__(self, spec: str, *, text_encoder: Path | None = None):
         self.spec = spec
         self.text_encoder = text_encoder   # --text-encoder: the RoBERTa folder, for the ports that take one
-        self.name = spec.partition("=")[0]
+        # The name before "=" (ModelSpec.split: pure; ModelSpec.parse would import every built-in model here, seconds
+        # that would hold up App.__init__); the model's own label (ModelSpec.label) comes once it has loaded.
+        self.name = ModelSpec.split(spec)[0]
         self._model: GroundingModel | None = None
         self._error: Exception | None = None
         self._loaded = threading.Event()
@@ -136,12 +139,12 @@ class PageModels:
         names = set(list_models())
         if spec in names:
             return spec
-        name, sep, rest = spec.partition("=")
-        if sep and name in names:
-            return f"{name}={self._path(rest, 'checkpoint')}"
-        if sep and _CODE_SPEC.match(name):
+        name, checkpoint = ModelSpec.split(spec)   # pure: nothing is looked at before _path checks the folder
+        if checkpoint is not None and name in names:
+            return f"{name}={self._path(checkpoint, 'checkpoint')}"
+        if checkpoint is not None and _CODE_SPEC.match(name):
             self._code()
-            return f"{name}={self._path(rest, 'checkpoint')}"
+            return f"{name}={self._path(checkpoint, 'checkpoint')}"
         if _CODE_SPEC.match(spec):
             self._code()
             return spec
@@ -226,7 +229,7 @@ class App:
 
     def _tell_tabs_models_changed(self) -> None:
         for tab in list(self.tabs.values()):
-            tab.models_changed()
+            tab.ask.models_changed()
 
     def expect_page_report(self, on_report: Callable[[str], None]) -> str:
         """A secret for one tab's page to report its address with (see :mod:`affviz.app.urlstate`); ``on_report``
@@ -435,7 +438,7 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
     def _(client: viser.ClientHandle) -> None:
         """Runs on viser's callback threads: a new browser tab."""
         tab = tabs[client.client_id] = Tab(app, client)
-        tab.models_changed()   # a model that finished loading while the tab was built, before it was listed
+        tab.ask.models_changed()   # a model that finished loading while the tab was built, before it was listed
 
     @server.on_client_disconnect
     def _(client: viser.ClientHandle) -> None:

@@ -1,6 +1,6 @@
-"""Dataset-wide metric tables: computed in the background (a count and an ETA), cached per task, shown per tab as
-tables, a class x affordance matrix and a histogram per model, each of which can become the tab's sample list; the
-per-sample scores also sort the list, by the metric of the affordance on screen."""
+"""Dataset-wide metric tables, computed: scores per model and task (a slice at a time, cached per task), the groups
+a table row or a histogram range stands for, the sort of a tab's list by the metric of the affordance on screen, and
+the histogram image. Each tab draws them (:class:`~affviz.app.metrics_panel.MetricsPanel`)."""
 from __future__ import annotations
 
 import threading
@@ -11,14 +11,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
-from affviz.app.text import md_escape
 from affviz.core.errors import AffvizError
-from affviz.core.metrics import METRICS, aggregate, format_metric, sample_metrics
+from affviz.core.metrics import format_metric, sample_metrics
 from affviz.evaluation import query_of
 
 if TYPE_CHECKING:
     from affviz.app.server import App
-    from affviz.app.tab import Tab
     from affviz.core.sample import Task
 
 ALL = "(all)"
@@ -26,7 +24,6 @@ METRIC_NAMES = {"auc": "AUC", "aiou": "aIoU", "sim": "SIM", "mae": "MAE"}
 WORST_FIRST = {"auc": False, "aiou": False, "sim": False, "mae": True}  # True: larger is worse
 DATASET_ORDER = "dataset order"
 RANGES = ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.0))   # the histogram's clickable AUC ranges
-NO_PICK = "(pick a row of the tables)"
 
 Pair = tuple[str, str]   # (sample id, affordance)
 
@@ -100,7 +97,7 @@ class Scoring:
 
 class DatasetTables:
     """Metric rows per model and dataset task (shared by every tab), computed once per task. It returns data
-    (rows, scores, groups, histogram images); the tabs draw them (:class:`MetricsPanel`)."""
+    (rows, scores, groups, histogram images); the tabs draw them (:class:`~affviz.app.metrics_panel.MetricsPanel`)."""
 
     def __init__(self, app: App):
         self.app = app
@@ -241,144 +238,3 @@ class DatasetTables:
         return {"task": task.id, "sample_id": task.sample_id, "object_class": sample.object_class,
                 "affordance": task.affordance, "split": task.split or sample.split, **sample_metrics(pred, gt)}
 
-
-class MetricsPanel:
-    """One tab's dataset metrics (in its Metrics folder): the split to evaluate on (test by default), the button,
-    progress with a count and an ETA, the tables, a histogram per model, and the controls that turn a table row or a
-    histogram range into the tab's sample list (viser's markdown cannot be clicked)."""
-
-    def __init__(self, tab: Tab, gui):
-        self.s = tab
-        splits = tuple(tab.ds.splits)
-        default = "test" if "test" in splits else (splits[0] if len(splits) == 1 else ALL)
-        self.split = gui.add_dropdown("Evaluate on", (*splits, ALL), initial_value=default,
-                                      hint="the split the dataset metrics are computed on")
-        self.button = gui.add_button("Compute dataset metrics", icon="table")
-        self.progress_bar = gui.add_progress_bar(0.0, visible=False)
-        self.progress_md = gui.add_markdown("", visible=False)
-        self.pick = gui.add_dropdown("Show the samples of", (NO_PICK,), visible=False,
-                                     hint="a row of the tables below: its samples become the list, worst first")
-        self.hist_folder = gui.add_folder("Histograms (per-sample AUC)", visible=False)
-        self.table_md = gui.add_markdown("")
-        self._hists: list = []
-        self._groups: dict[str, Group] = {}
-        self._lock = threading.Lock()
-        g = tab.guarded
-        self.button.on_click(g(lambda _: self.start()))
-        self.pick.on_update(g(lambda _: self._picked()))
-
-    def start(self) -> None:
-        """Runs on viser's callback threads (the button): the scoring runs on the tab's executor, a slice per job,
-        so the tab's answers and clicks are not held up behind the whole split."""
-        work = self.s.app.tables.scoring(self.s.active_models(), self.split.value)
-        self.s.executor.submit(self._started, work)
-
-    def _started(self, work: Scoring) -> None:
-        """Runs on the tab's executor."""
-        self.progress_started(work.total)
-        self._step(work)
-
-    def _step(self, work: Scoring) -> None:
-        """Runs on the tab's executor: one slice, its progress, then the next slice behind the jobs queued since."""
-        try:
-            work.step()
-        except BaseException:
-            self.progress_done()
-            raise
-        if not work.finished:
-            self.progress(work.done, work.total, work.eta_s)
-            if not self.s.executor.stopping:   # (the tab was closed: nobody to show it to)
-                self.s.executor.submit(self._step, work)
-            return
-        self.progress_done()
-        self.show(work.models, work.split)
-
-    # --- progress (on the tab's executor) ------------------------------------------------------------------
-    def progress_started(self, total: int) -> None:
-        self.progress_bar.value = 0.0
-        self.progress_bar.visible = total > 0
-        self.progress_md.content = f"Scoring {total} tasks …" if total else ""
-        self.progress_md.visible = total > 0
-
-    def progress(self, done: int, total: int, eta_s: float) -> None:
-        self.progress_bar.value = 100.0 * done / max(total, 1)
-        self.progress_md.content = f"Scored **{done} of {total}** tasks · about {eta_s:.0f} s left"
-
-    def progress_done(self) -> None:
-        self.progress_bar.visible = False
-        self.progress_md.visible = False
-
-    # --- results -------------------------------------------------------------------------------------------
-    def show(self, models: list[str], split: str) -> None:
-        tables = self.s.app.tables
-        models = [m for m in models if tables.rows(m, split)]
-        with self._lock:
-            groups = tables.groups(models, split)
-            self._groups = {g.label: g for g in groups}
-            # Programmatic: the pick's callback ignores these (see Tab.guarded).
-            self.pick.options = (NO_PICK, *self._groups)
-            self.pick.value = NO_PICK
-            self.pick.visible = bool(groups)
-            for handle in self._hists:
-                handle.remove()
-            self._hists = []
-            with self.hist_folder:
-                for m in models:
-                    self._add_histogram(m, split)
-            self.hist_folder.visible = bool(models)
-            # The tables last: when they appear, the row picker, the ranges and the sorts are all in place.
-            self.s.sort_options_changed(tables.sort_options())
-            self.table_md.content = self._tables_md(models, split) or "No model answered any task of this split."
-
-    def _add_histogram(self, model: str, split: str) -> None:
-        tables = self.s.app.tables
-        auc = tables.pair_scores(model, "auc")   # one value per (sample, affordance), as the ranges count them
-        values = [auc[p] for p in {(r["sample_id"], r["affordance"]) for r in tables.rows(model, split)}]
-        image = self.s.client.gui.add_image(histogram(values, title=f"{model} · {split}"), label=model)
-        ranges = tables.range_groups(model, split)
-        buttons = self.s.client.gui.add_button_group(f"{model}: show AUC", [g.label for g in ranges],
-                                                     hint="the samples whose AUC is in this range")
-        by_label = {g.label: g for g in ranges}
-        buttons.on_click(self.s.guarded(
-            lambda ev: self.s.show_group(f"{model} AUC {ev.target.value.split(':')[0]} ({split})",
-                                         by_label[ev.target.value].pairs)))
-        self._hists += [image, buttons]
-
-    def _picked(self) -> None:
-        group = self._groups.get(self.pick.value)
-        if group is not None:
-            self.s.show_group(f"{group.label.split(' · ')[0]} ({self.split.value})", group.pairs)
-
-    def _tables_md(self, models: list[str], split: str) -> str:
-        tables = self.s.app.tables
-        lines = []
-        for name in models:
-            rows = tables.rows(name, split)
-            t = aggregate(rows)
-            lines += [f"**{md_escape(name)}** on **{md_escape(split)}** ({len(rows)} tasks)", "",
-                      "| group | AUC | aIoU | SIM | MAE | n |", "|---|---|---|---|---|---|"]
-            groups = [("overall", t["overall"])] + [(f"class {k}", v) for k, v in t["object_class"].items()] + \
-                     [(f"aff {k}", v) for k, v in t["affordance"].items()]
-            for g, v in groups:
-                lines.append(f"| {md_escape(g)} | " + " | ".join(format_metric(k, v[k], short=True) for k in METRICS)
-                             + f" | {v['n']} |")
-            lines += ["", *self._matrix_md(rows), ""]
-        return "\n".join(lines)
-
-    @staticmethod
-    def _matrix_md(rows: list[dict]) -> list[str]:
-        """AUC per class (rows) x affordance (columns), '·' where the class has no task of that affordance."""
-        classes = sorted({r["object_class"] for r in rows})
-        affs = sorted({r["affordance"] for r in rows})
-        cells: dict[tuple[str, str], list[float]] = {}
-        for r in rows:
-            cells.setdefault((r["object_class"], r["affordance"]), []).append(r["auc"])
-        out = ["AUC, class × affordance:", "", "| class | " + " | ".join(md_escape(a) for a in affs) + " |",
-               "|---|" + "---|" * len(affs)]
-        for c in classes:
-            vals = []
-            for a in affs:
-                v = cells.get((c, a))
-                vals.append("·" if v is None else (_pct(float(np.nanmean(v))) if np.isfinite(v).any() else "–"))
-            out.append(f"| {md_escape(c)} | " + " | ".join(vals) + " |")
-        return out

@@ -1,4 +1,4 @@
-"""matplotlib 3.11.2's viridis, inferno as 256-entry RGB tables, 0..255 (6-digit hex).
+"""matplotlib 3.11.2's viridis, inferno, bwr as 256-entry RGB tables, 0..255 (6-digit hex).
 
 Written by scripts/make_colormap_tables.py: do not edit by hand.
 """
@@ -51,5 +51,29 @@ TABLES: dict[str, str] = {
         "f7d340 f6d543 f6d746 f5d949 f5db4c f4dd4f f4df53 f4e156 f3e35a f3e55d f2e661 f2e865 "
         "f2ea69 f1ec6d f1ed71 f1ef75 f1f179 f2f27d f2f482 f3f586 f3f68a f4f88e f5f992 f6fa96 "
         "f8fb9a f9fc9d fafda1 fcffa4 "
+    ),
+    "bwr": (
+        "0000ff 0202ff 0404ff 0606ff 0808ff 0a0aff 0c0cff 0e0eff 1010ff 1212ff 1414ff 1616ff "
+        "1818ff 1a1aff 1c1cff 1e1eff 2020ff 2222ff 2424ff 2626ff 2828ff 2a2aff 2c2cff 2e2eff "
+        "3030ff 3232ff 3434ff 3636ff 3838ff 3a3aff 3c3cff 3e3eff 4040ff 4242ff 4444ff 4646ff "
+        "4848ff 4a4aff 4c4cff 4e4eff 5050ff 5252ff 5454ff 5656ff 5858ff 5a5aff 5c5cff 5e5eff "
+        "6060ff 6262ff 6464ff 6666ff 6868ff 6a6aff 6c6cff 6e6eff 7070ff 7272ff 7474ff 7676ff "
+        "7878ff 7a7aff 7c7cff 7e7eff 8080ff 8282ff 8484ff 8686ff 8888ff 8a8aff 8c8cff 8e8eff "
+        "9090ff 9292ff 9494ff 9696ff 9898ff 9a9aff 9c9cff 9e9eff a0a0ff a2a2ff a4a4ff a6a6ff "
+        "a8a8ff aaaaff acacff aeaeff b0b0ff b2b2ff b4b4ff b6b6ff b8b8ff babaff bcbcff bebeff "
+        "c0c0ff c2c2ff c4c4ff c6c6ff c8c8ff cacaff ccccff ceceff d0d0ff d2d2ff d4d4ff d6d6ff "
+        "d8d8ff dadaff dcdcff dedeff e0e0ff e2e2ff e4e4ff e6e6ff e8e8ff eaeaff ececff eeeeff "
+        "f0f0ff f2f2ff f4f4ff f6f6ff f8f8ff fafaff fcfcff fefeff fffefe fffcfc fffafa fff8f8 "
+        "fff6f6 fff4f4 fff2f2 fff0f0 ffeeee ffecec ffeaea ffe8e8 ffe6e6 ffe4e4 ffe2e2 ffe0e0 "
+        "ffdede ffdcdc ffdada ffd8d8 ffd6d6 ffd4d4 ffd2d2 ffd0d0 ffcece ffcccc ffcaca ffc8c8 "
+        "ffc6c6 ffc4c4 ffc2c2 ffc0c0 ffbebe ffbcbc ffbaba ffb8b8 ffb6b6 ffb4b4 ffb2b2 ffb0b0 "
+        "ffaeae ffacac ffaaaa ffa8a8 ffa6a6 ffa4a4 ffa2a2 ffa0a0 ff9e9e ff9c9c ff9a9a ff9898 "
+        "ff9696 ff9494 ff9292 ff9090 ff8e8e ff8c8c ff8a8a ff8888 ff8686 ff8484 ff8282 ff8080 "
+        "ff7e7e ff7c7c ff7a7a ff7878 ff7676 ff7474 ff7272 ff7070 ff6e6e ff6c6c ff6a6a ff6868 "
+        "ff6666 ff6464 ff6262 ff6060 ff5e5e ff5c5c ff5a5a ff5858 ff5656 ff5454 ff5252 ff5050 "
+        "ff4e4e ff4c4c ff4a4a ff4848 ff4646 ff4444 ff4242 ff4040 ff3e3e ff3c3c ff3a3a ff3838 "
+        "ff3636 ff3434 ff3232 ff3030 ff2e2e ff2c2c ff2a2a ff2828 ff2626 ff2424 ff2222 ff2020 "
+        "ff1e1e ff1c1c ff1a1a ff1818 ff1616 ff1414 ff1212 ff1010 ff0e0e ff0c0c ff0a0a ff0808 "
+        "ff0606 ff0404 ff0202 ff0000 "
     ),
 }

@@ -1,8 +1,9 @@
 """Colour maps for per-point scores → uint8 RGB. One value range for every pane; NaN shows as the lowest colour.
 
-``viridis`` and ``inferno`` are matplotlib's own 256-entry tables (``_colormap_tables.py``, written once by
-``scripts/make_colormap_tables.py``) looked up as matplotlib does, so a pane matches a matplotlib figure of the same
-scores; ``grey-red`` (the field's figures) and the diverging map are linear ramps between a few colours.
+``viridis``, ``inferno`` and the difference map (``bwr``) are matplotlib's own 256-entry tables
+(``_colormap_tables.py``, written once by ``scripts/make_colormap_tables.py``) looked up as matplotlib does, so a pane
+matches a matplotlib figure of the same scores; ``grey-red`` (the field's figures: not a matplotlib map) is the
+linear ramp those figures use.
 """
 from __future__ import annotations
 
@@ -15,15 +16,16 @@ _RAMPS: dict[str, np.ndarray] = {
     # The reference colouring of IAG-Net / LASO figures: grey (190, 190, 190) at 0 → red (255, 0, 0) at 1.
     "grey-red": np.array([[0.0, 190, 190, 190], [1.0, 255, 0, 0]]),
 }
-# 256-entry lookup tables (N, 3) uint8, perceptually ordered.
-_LUTS: dict[str, np.ndarray] = {
+# matplotlib's 256-entry lookup tables (N, 3) uint8.
+_TABLES: dict[str, np.ndarray] = {
     name: np.frombuffer(bytes.fromhex(hexes.replace(" ", "")), dtype=np.uint8).reshape(-1, 3)
     for name, hexes in TABLES.items()
 }
-# Diverging map for differences (prediction − GT): blue below 0, near-white at 0, red above (ColorBrewer RdBu's
-# 7-class outer colours around a light grey; no matplotlib map, so no table).
-_DIVERGING = np.array([[0.0, 33, 102, 172], [0.25, 103, 169, 207], [0.5, 240, 240, 240], [0.75, 239, 138, 98],
-                       [1.0, 178, 24, 43]])
+# The map for differences (prediction − GT): blue below 0, near-white at 0, red above. Not offered for scores.
+DIVERGING_MAP = "bwr"
+_DIVERGING = _TABLES[DIVERGING_MAP]
+# The perceptually ordered ones, offered for scores.
+_LUTS: dict[str, np.ndarray] = {name: lut for name, lut in _TABLES.items() if name != DIVERGING_MAP}
 # One colour per affordance for argmax views, distinguishable on grey: matplotlib's tab10, then tab20's light and
 # tab20b's colours.
 CATEGORICAL = np.array([
@@ -67,9 +69,9 @@ def grey_red(values: np.ndarray) -> np.ndarray:
 
 
 def diverging(values: np.ndarray, *, span: float = 1.0) -> np.ndarray:
-    """(N,) signed differences in [-span, span] → (N, 3) uint8, white at 0."""
+    """(N,) signed differences in [-span, span] → (N, 3) uint8 through matplotlib's bwr, near-white at 0."""
     v = np.asarray(values, dtype=np.float64)
-    return _interp(_DIVERGING, (v / max(span, 1e-12) + 1.0) / 2.0)
+    return _lookup(_DIVERGING, (v / max(span, 1e-12) + 1.0) / 2.0)
 
 
 def binarized(values: np.ndarray, threshold: float, name: str = "grey-red") -> np.ndarray:
@@ -91,5 +93,5 @@ def argmax_colors(channels: np.ndarray, *, floor: float = 0.5) -> tuple[np.ndarr
 def colorbar(name: str, *, width: int = 256, height: int = 16, diverging_map: bool = False) -> np.ndarray:
     """An (height, width, 3) uint8 image of a colour map from its low end (left) to its high end (right)."""
     t = np.linspace(0, 1, width)
-    row = _interp(_DIVERGING, t) if diverging_map else _map(name, t)
+    row = _lookup(_DIVERGING, t) if diverging_map else _map(name, t)
     return np.repeat(row[None], height, axis=0)

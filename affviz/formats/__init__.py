@@ -17,6 +17,7 @@ FORMATS: dict[str, str] = {
     "affordancenet": "affviz.formats.affordancenet",
     "piad": "affviz.formats.piad",
     "piadv2": "affviz.formats.piadv2",
+    "partnet": "affviz.formats.partnet",   # a folder of PartNet-Mobility objects (before affviz: they hold meshes)
     "affviz": "affviz.formats.native",
 }
 
@@ -39,7 +40,8 @@ def detect_format(path: str | Path) -> str:
         if format_module(name).detect(root):
             return name
     raise UnknownFormatError(
-        "not a dataset folder of any known format (LASO, PIAD, PIADv2, 3D AffordanceNet, affviz)", file=root,
+        "not a dataset folder of any known format (LASO, PIAD, PIADv2, 3D AffordanceNet, PartNet-Mobility, "
+        "affviz)", file=root,
         fix="point at the folder holding anno_*.pkl, Data/ or *_data.pkl, or a folder of meshes/point clouds")
 
 

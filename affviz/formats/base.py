@@ -5,11 +5,13 @@ A format module defines ``NAME``, ``detect(root) -> bool`` and ``open(root, **op
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
-from affviz.core.errors import Problem, ReadOnlyError
+from affviz.core.errors import Problem, ReadOnlyError, WriteError
 from affviz.core.sample import Sample, Task
 from affviz.store import Store
 
@@ -106,3 +108,16 @@ def finite_points(points: np.ndarray, *, file: Path | str, entry: object, proble
                                 fix="fix or remove those points; the sample is left out"))
         return False
     return True
+
+
+def replace_creating_folder(store: Store, path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """``store.replace(path, write)``, first creating ``path``'s folder when the save writes a file's first copy;
+    ReadOnlyError / WriteError naming the folder when it cannot be made."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except PermissionError as exc:
+        raise ReadOnlyError(f"cannot create the folder: {exc.strerror}", file=path.parent,
+                            fix="make the dataset folder writable") from exc
+    except OSError as exc:
+        raise WriteError(f"cannot create the folder: {exc.strerror}", file=path.parent) from exc
+    store.replace(path, write)

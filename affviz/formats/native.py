@@ -31,9 +31,9 @@ import numpy as np
 from affviz.core import surface
 from affviz.core.affordances import CANONICAL, canonical
 from affviz.core.arrays import MAX_ARRAY_BYTES, label_problem, read_npy, read_npz_member
-from affviz.core.errors import FormatError, LabelError, Problem, ReadOnlyError, WriteError
+from affviz.core.errors import FormatError, LabelError, Problem, ReadOnlyError
 from affviz.core.sample import InteractionImage, Mesh, Sample, Task
-from affviz.formats.base import Backend, Changes, finite_points, up_axis
+from affviz.formats.base import Backend, Changes, finite_points, replace_creating_folder, up_axis
 from affviz.formats.piad import LazyBoxImage
 from affviz.store import Store
 
@@ -659,24 +659,13 @@ class NativeBackend(Backend):
         except ValueError:
             return str(path)
 
-    @staticmethod
-    def _replace(store: Store, path: Path, write: Callable[[BinaryIO], object]) -> None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except PermissionError as exc:
-            raise ReadOnlyError(f"cannot create the folder: {exc.strerror}", file=path.parent,
-                                fix="make the dataset folder writable") from exc
-        except OSError as exc:
-            raise WriteError(f"cannot create the folder: {exc.strerror}", file=path.parent) from exc
-        store.replace(path, write)
-
     def _write_manifest(self, store: Store) -> None:
         indent: int | str | None = 2
         if self._text is not None:  # keep the file's own indentation (a one-line manifest stays one line)
             m = re.search(r"\n([ \t]+)\S", self._text)
             indent = m.group(1) if m else (None if "\n" not in self._text.strip() else 2)
         text = json.dumps(self._manifest, indent=indent, ensure_ascii=False) + "\n"
-        self._replace(store, self.manifest_path, lambda f: f.write(text.encode("utf-8")))
+        replace_creating_folder(store, self.manifest_path, lambda f: f.write(text.encode("utf-8")))
         self._text, self._on_disk, self._dirty = text, True, False
 
     @staticmethod
@@ -734,7 +723,7 @@ class NativeBackend(Backend):
                 # Labels are per point: pin the sampled points the labels were drawn on.
                 pts, _ = self._geometry(e, with_mesh=False)
                 path = self._new_file("points", sid, ".npy")
-                self._replace(store, path, lambda f, pts=pts: np.save(f, pts, allow_pickle=False))  # type: ignore[misc]  # mypy#15459
+                replace_creating_folder(store, path, lambda f, pts=pts: np.save(f, pts, allow_pickle=False))  # type: ignore[misc]  # mypy#15459
                 e.points, e.raw["points"], self._dirty = path, self._rel(path), True
             src = e.labels
             old: dict[str, np.ndarray] = {}
@@ -750,7 +739,7 @@ class NativeBackend(Backend):
                 else:
                     updates[key] = np.asarray(values, dtype=np.float32)
             path = src or self._new_file("labels", sid, ".npz")
-            self._replace(store, path, self._write_npz(src, updates))
+            replace_creating_folder(store, path, self._write_npz(src, updates))
             if src is None:
                 e.labels, e.raw["labels"], self._dirty = path, self._rel(path), True
             for aff in channels:

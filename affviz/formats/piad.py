@@ -17,16 +17,18 @@ tolerantly (see ``PathResolver``).
   is paired with the (k mod n)-th of that class's n point clouds (in ``Point_Train`` order), id ``"train/{i}"`` with i
   the image's line in ``Img_Train.txt``.
 
-The helpers below the backend (setting folder, path resolution, LabelMe boxes, lazily boxed images, the shared
-backend plumbing) are reused by the PIADv2 module.
+What PIADv2 (piadv2.py) lays out the same way is written once here and used by it: finding the setting folder
+(``detect_lists``, ``open_setting_dir``), ``PairedBackend`` (list files, problems, training pairs in turn, the soft
+label check, writable paths), path resolution, LabelMe boxes and lazily boxed images.
 """
 from __future__ import annotations
 
 import json
 import os
 import re
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from pathlib import Path, PurePosixPath
+from typing import TypeVar
 
 import numpy as np
 
@@ -40,6 +42,7 @@ from affviz.store import Store
 NAME = "piad"
 SETTINGS = ("Seen", "Unseen")
 SPLITS = {"train": "Train", "test": "Test"}          # split name -> spelling in the list file names
+POINT_LISTS = tuple(f"Point_{tag}.txt" for tag in SPLITS.values())   # any one marks a folder of list files
 NUM_POINTS = 2048
 # The 17 score columns, in file order, as PIAD spells them (no ``pull``; ``wrapgrasp`` without underscore).
 COLUMNS = ("grasp", "contain", "lift", "open", "lay", "sit", "support", "wrapgrasp", "pour", "move", "display",
@@ -56,11 +59,11 @@ UNSEEN_CLASSES = ("Knife", "Refrigerator", "Earphone", "Bag", "Keyboard", "Chair
                   # test-only classes of the Unseen setting
                   "Bed", "Dishwasher", "Microwave", "Scissors", "Vase", "Laptop")
 _TOKEN = re.compile(rb"[^ \t\r\n]+")
+K = TypeVar("K", bound=Hashable)   # what groups training images with point clouds
 
 
 def detect(root: Path) -> bool:
-    root = Path(root)
-    return find_setting_dir(root, SETTINGS, _has_lists) is not None or _has_lists(root)
+    return detect_lists(Path(root), SETTINGS, POINT_LISTS)
 
 
 def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> PiadBackend:  # noqa: A001
@@ -71,19 +74,9 @@ def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> PiadBack
     and listed in ``problems``; by default they are parsed when first read and a broken one raises ``FormatError``.
     """
     root = Path(root)
-    name = _setting_name(setting, SETTINGS, root)
-    setting_dir = find_setting_dir(root, (name,), _has_lists) or find_setting_dir(root, (), _has_lists)
-    if setting_dir is None:
-        found = [s for s in SETTINGS if find_setting_dir(root, (s,), _has_lists)]
-        raise FormatError(f"no Data/{name} folder with Point_Train.txt / Point_Test.txt lists", file=root,
-                          fix=f"open the folder holding Data/, or choose setting= one of {found}" if found else
-                          "open the folder holding Data/Seen or Data/Unseen")
+    setting_dir = open_setting_dir(root, setting, SETTINGS, POINT_LISTS, lists="Point_Train.txt / Point_Test.txt",
+                                   other_setting="open the folder holding Data/, or ")
     return PiadBackend(root, setting_dir, verify=verify)
-
-
-def _has_lists(folder: Path) -> bool:
-    names = _listdir(folder)
-    return any(f"Point_{tag}.txt" in names for tag in SPLITS.values())
 
 
 class PairedBackend(Backend):
@@ -144,6 +137,62 @@ class PairedBackend(Backend):
             self._split[sid] = split
             self._class[sid] = cls
         return sid
+
+    def pair_in_turn(self, split: str, images: list[InteractionImage | None], group: Callable[[str], K],
+                     image_group: Callable[[InteractionImage], K],
+                     knowledge: list[dict | None] | None = None) -> tuple[list[Task], dict[K, int]]:
+        """The training tasks of ``split``. The reference pairs each image with a random point cloud of its group;
+        here, reproducibly, the k-th image of a group (in list order) goes with the (k mod n)-th of the group's n
+        point clouds (in list order). ``group``: a sample id's group, ``image_group``: an image's. Returns the
+        tasks (id ``"{split}/{i}"``, i the image's line) and, per group with images but no point cloud, how many."""
+        pools: dict[K, list[str]] = {}
+        for sid in self._files:
+            if self._split[sid] == split:
+                pools.setdefault(group(sid), []).append(sid)
+        seen: dict[K, int] = {}
+        unpaired: dict[K, int] = {}
+        tasks = []
+        for i, img in enumerate(images):
+            if img is None:
+                continue
+            key = image_group(img)
+            pool = pools.get(key)
+            if not pool:
+                unpaired[key] = unpaired.get(key, 0) + 1
+                continue
+            k = seen.get(key, 0)
+            seen[key] = k + 1
+            tasks.append(Task(id=f"{split}/{i}", sample_id=pool[k % len(pool)], affordance=img.affordance,
+                              split=split, image=img, knowledge=knowledge[i] if knowledge is not None else None))
+        return tasks, unpaired
+
+    def image_problems(self, image_at: str, box_at: str | None = None) -> Callable[[FormatError, str], None]:
+        """A ``LazyBoxImage``'s ``on_problem``: its problem is recorded at the list line that named the image
+        (``image_at``) or, for its boxes, the box file (``box_at``, where another list names it), before the
+        problem's own entry."""
+        def report(exc: FormatError, kind: str) -> None:
+            where = box_at if kind == "box" and box_at is not None else image_at
+            self.problem(exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
+                         fix=exc.fix)
+        return report
+
+    def soft_labels(self, column: np.ndarray, *, name: str, unit: str, path: Path, where: Callable[[int], str],
+                    fix: str) -> bool:
+        """Whether ``column`` holds soft labels (finite, in [0, 1]); if not, the problem is recorded (the sample is
+        shown without it) at ``where(i)`` of the first bad value. ``name`` / ``unit`` say what the column and its
+        values are called in the format, ``fix`` what they should be."""
+        nan = ~np.isfinite(column)
+        if nan.any():
+            self.problem(f"the {name} has NaN or infinite {unit}; the sample is shown without it", file=path,
+                         entry=where(int(np.argmax(nan))))
+            return False
+        out = (column < 0) | (column > 1)
+        if out.any():
+            self.problem(f"the {name} has {int(out.sum())} {unit} outside [0, 1] (range [{column.min():g}, "
+                         f"{column.max():g}]); the sample is shown without it", file=path,
+                         entry=where(int(np.argmax(out))), fix=f"{fix}; fix the column (or label it again here)")
+            return False
+        return True
 
     def verify_all(self, images: Iterable[InteractionImage]) -> None:
         """Parse every sample (and box file) now; leave out the broken ones and the tasks that use them."""
@@ -264,18 +313,10 @@ class PiadBackend(PairedBackend):
         obj = tokens[-3] if len(tokens) >= 4 else None
         img = LazyBoxImage(path=path, affordance=aff, object_class=obj, box_file=box_file,
                            meta={"list_file": img_list.name, "line": i + 1},
-                           on_problem=self._box_problem(box_list, i))
+                           on_problem=self.image_problems(f"{img_list.name} line {i + 1}",
+                                                          box_at=f"{box_list.name} line {i + 1}"))
         self._class_images.setdefault((split, obj or ""), []).append(img)
         return img
-
-    def _box_problem(self, box_list: Path, i: int) -> Callable[[FormatError, str], None]:
-        img_list = box_list.with_name(box_list.name.replace("Box_", "Img_", 1))
-
-        def report(exc: FormatError, kind: str) -> None:
-            where = f"{(box_list if kind == 'box' else img_list).name} line {i + 1}"
-            self.problem(exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
-                         fix=exc.fix)
-        return report
 
     def _test_tasks(self, split: str, images: list[InteractionImage | None], points: list[str | None]) -> list[Task]:
         if len(images) != len(points):
@@ -294,25 +335,10 @@ class PiadBackend(PairedBackend):
         return tasks
 
     def _train_tasks(self, split: str, images: list[InteractionImage | None]) -> list[Task]:
-        by_class: dict[str, list[str]] = {}
-        for sid, cls in self._class.items():
-            if self._split[sid] == split:
-                by_class.setdefault(cls, []).append(sid)
-        seen: dict[str, int] = {}
-        unpaired: dict[str, int] = {}
-        tasks = []
-        for i, img in enumerate(images):
-            if img is None:
-                continue
-            pool = by_class.get(img.object_class or "")
-            if not pool:
-                unpaired[img.object_class or "?"] = unpaired.get(img.object_class or "?", 0) + 1
-                continue
-            k = seen.get(img.object_class or "", 0)
-            seen[img.object_class or ""] = k + 1
-            tasks.append(Task(id=f"{split}/{i}", sample_id=pool[k % len(pool)], affordance=img.affordance,
-                              split=split, image=img))
+        tasks, unpaired = self.pair_in_turn(split, images, group=self._class.__getitem__,
+                                            image_group=lambda img: img.object_class or "")
         for cls, n in unpaired.items():
+            cls = cls or "?"
             self.problem(f"{n} {cls} images have no {cls} point cloud in Point_{SPLITS[split]}.txt; they have no task",
                          file=self.setting_dir / f"Img_{SPLITS[split]}.txt")
         return tasks
@@ -333,21 +359,9 @@ class PiadBackend(PairedBackend):
         points = values[:, :3].astype(np.float32)
         check_finite(self, points, path, lambda i: f"line {i + 1}")
         scores = values[:, 3:].astype(np.float32)
-        labels = {}
-        nan = ~np.isfinite(scores)
-        bad = nan | (scores < 0) | (scores > 1)            # NaN compares False: it is in ``nan``
-        for j, aff in enumerate(self.affordances):
-            if not bad[:, j].any():
-                labels[aff] = scores[:, j].copy()
-            elif nan[:, j].any():
-                self.problem(f"the {COLUMNS[j]!r} column has NaN or infinite scores; the sample is shown without it",
-                             file=path, entry=f"line {int(np.argmax(nan[:, j])) + 1}")
-            else:
-                col = scores[:, j]
-                self.problem(f"the {COLUMNS[j]!r} column has {int(bad[:, j].sum())} scores outside [0, 1] (range "
-                             f"[{col.min():g}, {col.max():g}]); the sample is shown without it", file=path,
-                             entry=f"line {int(np.argmax(bad[:, j])) + 1}",
-                             fix="scores are soft labels in [0, 1]; fix the column (or label it again here)")
+        labels = {aff: scores[:, j].copy() for j, aff in enumerate(self.affordances)
+                  if self.soft_labels(scores[:, j], name=f"{COLUMNS[j]!r} column", unit="scores", path=path,
+                                      where=lambda i: f"line {i + 1}", fix="scores are soft labels in [0, 1]")}
         split, cls = self._split[sample_id], self._class[sample_id]
         return Sample(id=sample_id, object_class=cls, split=split, points=points, labels=labels,
                       images=list(self._class_images.get((split, cls), [])),
@@ -446,14 +460,43 @@ def _setting_name(setting: str, settings: tuple[str, ...], root: Path) -> str:
     raise AffvizError(f"unknown setting {setting!r}", file=root, fix=f"use setting= one of {', '.join(settings)}")
 
 
-def find_setting_dir(root: Path, settings: tuple[str, ...], has_lists: Callable[[Path], bool]) -> Path | None:
+def has_lists(folder: Path, point_lists: tuple[str, ...]) -> bool:
+    """Whether ``folder`` holds one of the list files ``point_lists`` (by exact name)."""
+    names = _listdir(folder)
+    return any(name in names for name in point_lists)
+
+
+def find_setting_dir(root: Path, settings: tuple[str, ...], point_lists: tuple[str, ...]) -> Path | None:
     """The folder holding the list files: ``root/Data/<setting>``, ``root/<setting>`` (root is ``Data/``), or
     ``root`` itself; with no ``settings`` only ``root`` is tried."""
     candidates = [root / "Data" / s for s in settings] + [root / s for s in settings] + ([] if settings else [root])
     for candidate in candidates:
-        if has_lists(candidate):
+        if has_lists(candidate, point_lists):
             return candidate
     return None
+
+
+def detect_lists(root: Path, settings: tuple[str, ...], point_lists: tuple[str, ...]) -> bool:
+    """A format's ``detect``: some setting folder under ``root``, or ``root`` itself, holds its point lists."""
+    return find_setting_dir(root, settings, point_lists) is not None or has_lists(root, point_lists)
+
+
+def open_setting_dir(root: Path, setting: str, settings: tuple[str, ...], point_lists: tuple[str, ...], *,
+                     lists: str, other_setting: str = "") -> Path:
+    """The folder of list files a format's ``open`` reads: setting ``setting``'s (any case), else ``root`` itself.
+
+    Raises AffvizError for a setting the format has not, FormatError where no folder holds the lists: its fix names
+    the settings that are there (after ``other_setting``), else the folders to open. ``lists`` names the lists.
+    """
+    name = _setting_name(setting, settings, root)
+    setting_dir = find_setting_dir(root, (name,), point_lists) or find_setting_dir(root, (), point_lists)
+    if setting_dir is None:
+        found = [s for s in settings if find_setting_dir(root, (s,), point_lists)]
+        folders = [f"Data/{s}" for s in settings]
+        raise FormatError(f"no Data/{name} folder with {lists} lists", file=root,
+                          fix=f"{other_setting}choose setting= one of {found}" if found else
+                          f"open the folder holding {', '.join(folders[:-1])} or {folders[-1]}")
+    return setting_dir
 
 
 class PathResolver:

@@ -28,13 +28,14 @@ from affviz.core.arrays import read_npy
 from affviz.core.errors import FormatError, ReadOnlyError
 from affviz.core.sample import InteractionImage, Sample, Task
 from affviz.formats.base import Changes
-from affviz.formats.piad import (LazyBoxImage, PairedBackend, _listdir, _setting_name, check_finite,
-                                 find_setting_dir, ordered_classes)
+from affviz.formats.piad import (LazyBoxImage, PairedBackend, check_finite, detect_lists, open_setting_dir,
+                                 ordered_classes)
 from affviz.store import Store
 
 NAME = "piadv2"
 SETTINGS = ("Seen", "Unseen_aff", "Unseen_obj")
 SPLITS = ("train", "val", "test")
+POINT_LISTS = tuple(f"Point_{s}.txt" for s in SPLITS)   # any one marks a folder of list files
 NUM_POINTS = 2048
 LABEL_COLUMN = 3
 MAX_COLUMNS = 64          # xyz, the label, and a few extra columns at most: a header claiming more is refused
@@ -52,8 +53,7 @@ HUMAN_PHRASES = 3
 
 
 def detect(root: Path) -> bool:
-    root = Path(root)
-    return find_setting_dir(root, SETTINGS, _has_lists) is not None or _has_lists(root)
+    return detect_lists(Path(root), SETTINGS, POINT_LISTS)
 
 
 def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> Piadv2Backend:  # noqa: A001
@@ -64,19 +64,8 @@ def open(root: Path, *, setting: str = "Seen", verify: bool = False) -> Piadv2Ba
     by default they are loaded when first read and a broken one raises ``FormatError``.
     """
     root = Path(root)
-    name = _setting_name(setting, SETTINGS, root)
-    setting_dir = find_setting_dir(root, (name,), _has_lists) or find_setting_dir(root, (), _has_lists)
-    if setting_dir is None:
-        found = [s for s in SETTINGS if find_setting_dir(root, (s,), _has_lists)]
-        raise FormatError(f"no Data/{name} folder with Point_{{train,val,test}}.txt lists", file=root,
-                          fix=f"choose setting= one of {found}" if found else
-                          "open the folder holding Data/Seen, Data/Unseen_aff or Data/Unseen_obj")
+    setting_dir = open_setting_dir(root, setting, SETTINGS, POINT_LISTS, lists="Point_{train,val,test}.txt")
     return Piadv2Backend(root, setting_dir, verify=verify)
-
-
-def _has_lists(folder: Path) -> bool:
-    names = _listdir(folder)
-    return any(f"Point_{s}.txt" in names for s in SPLITS)
 
 
 def _components(line: str) -> tuple[str, str] | None:
@@ -152,9 +141,7 @@ class Piadv2Backend(PairedBackend):
             img = LazyBoxImage(path=path, affordance=aff, object_class=obj,
                                box_file=beside if beside.is_file() else None,
                                meta={"list_file": list_file.name, "line": i + 1},
-                               on_problem=lambda exc, kind, where=f"{list_file.name} line {i + 1}": self.problem(  # type: ignore[misc]  # mypy#15459
-                                   exc.problem, file=exc.file, entry=f"{where}, {exc.entry}" if exc.entry else where,
-                                   fix=exc.fix))
+                               on_problem=self.image_problems(f"{list_file.name} line {i + 1}"))
             self._group_images.setdefault((split, obj, aff), []).append(img)
             out.append(img)
         return out
@@ -208,25 +195,9 @@ class Piadv2Backend(PairedBackend):
 
     def _train_tasks(self, split: str, images: list[InteractionImage | None],
                      knowledge: list[dict | None]) -> list[Task]:
-        groups: dict[tuple[str, str], list[str]] = {}
-        for sid in self._files:
-            if self._split[sid] == split:
-                groups.setdefault((self._class[sid], self._aff[sid]), []).append(sid)
-        seen: dict[tuple[str, str], int] = {}
-        unpaired: dict[tuple[str, str], int] = {}
-        tasks = []
-        for i, img in enumerate(images):
-            if img is None:
-                continue
-            key = (img.object_class or "", img.affordance)
-            pool = groups.get(key)
-            if not pool:
-                unpaired[key] = unpaired.get(key, 0) + 1
-                continue
-            k = seen.get(key, 0)
-            seen[key] = k + 1
-            tasks.append(Task(id=f"{split}/{i}", sample_id=pool[k % len(pool)], affordance=img.affordance,
-                              split=split, image=img, knowledge=knowledge[i]))
+        tasks, unpaired = self.pair_in_turn(split, images, group=lambda sid: (self._class[sid], self._aff[sid]),
+                                            image_group=lambda img: (img.object_class or "", img.affordance),
+                                            knowledge=knowledge)
         for (obj, aff), n in unpaired.items():
             self.problem(f"{n} {obj}/{aff} images have no {obj} point cloud under a {aff} folder in "
                          f"Point_{split}.txt; they have no task", file=self.setting_dir / f"Img_{split}.txt")
@@ -253,19 +224,10 @@ class Piadv2Backend(PairedBackend):
         points = arr[:, :3].astype(np.float32)
         check_finite(self, points, path, lambda i: f"row {i}")
         split, cls = self._split[sample_id], self._class[sample_id]
-        labels = {}
         column = arr[:, LABEL_COLUMN].astype(np.float32)
-        if not np.isfinite(column).all():
-            self.problem(f"the {aff!r} label column has NaN or infinite values; the sample is shown without it",
-                         file=path, entry=f"row {int(np.argmax(~np.isfinite(column)))}")
-        elif column.min() < 0 or column.max() > 1:
-            out = (column < 0) | (column > 1)
-            self.problem(f"the {aff!r} label column has {int(out.sum())} values outside [0, 1] (range "
-                         f"[{column.min():g}, {column.max():g}]); the sample is shown without it", file=path,
-                         entry=f"row {int(np.argmax(out))}",
-                         fix="labels are soft scores in [0, 1]; fix the column (or label it again here)")
-        else:
-            labels[aff] = column
+        labels = ({aff: column} if self.soft_labels(column, name=f"{aff!r} label column", unit="values", path=path,
+                                                    where=lambda i: f"row {i}", fix="labels are soft scores in [0, 1]")
+                  else {})
         return Sample(id=sample_id, object_class=cls, split=split, points=points, labels=labels,
                       images=list(self._group_images.get((split, cls, aff), [])),
                       meta={"file": str(path), "columns": int(arr.shape[1]),

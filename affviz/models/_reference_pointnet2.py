@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["ref_square_distance", "ref_farthest_point_sample", "ref_query_ball_point", "ref_index_points",
-           "randomize_batchnorm", "BenchmarkPair",
+           "BenchmarkPair",
            "RefSetAbstractionMsg", "RefFeaturePropagation", "RefPointNet2Encoder", "RefPointNet2Decoder"]
 
 
@@ -179,32 +179,20 @@ class RefPointNet2Decoder(nn.Module):
 
 
 # ------------------------------------------------------------------------------------- helpers for tests and benchmarks
-def randomize_batchnorm(module: nn.Module, generator: torch.Generator) -> None:
-    """Give every BatchNorm non-trivial running statistics and affine parameters (defaults hide layout bugs)."""
-    with torch.no_grad():
-        for m in module.modules():
-            if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
-                n = m.num_features
-                assert m.running_mean is not None and m.running_var is not None  # track_running_stats
-                m.running_mean.copy_(torch.rand(n, generator=generator) - 0.5)
-                m.running_var.copy_(torch.rand(n, generator=generator) * 1.5 + 0.5)
-                m.weight.copy_(torch.rand(n, generator=generator) + 0.5)
-                m.bias.copy_(torch.rand(n, generator=generator) * 0.6 - 0.3)
-
-
 class BenchmarkPair:
     """The reference and the fast encoder + fp3/fp2/fp1 on one cloud, with the same weights, in eval mode, no grad,
     every FPS starting at index 0, on ``threads`` CPU threads (restored by :meth:`close`)."""
 
     def __init__(self, points, *, threads: int = 2, seed: int = 0):
         from affviz.models.pointnet2 import PointNet2Decoder, PointNet2Encoder
+        from affviz.models.reference import randomise_batchnorm
 
         self._threads = torch.get_num_threads()
         torch.set_num_threads(threads)
         torch.manual_seed(seed)
         self._enc, self._dec = PointNet2Encoder().eval(), PointNet2Decoder().eval()
-        randomize_batchnorm(self._enc, torch.Generator().manual_seed(seed))
-        randomize_batchnorm(self._dec, torch.Generator().manual_seed(seed + 1))
+        randomise_batchnorm(self._enc, torch.Generator().manual_seed(seed))
+        randomise_batchnorm(self._dec, torch.Generator().manual_seed(seed + 1))
         self._renc, self._rdec = RefPointNet2Encoder().eval(), RefPointNet2Decoder().eval()
         self._renc.load_state_dict(self._enc.state_dict())
         self._rdec.load_state_dict(self._dec.state_dict())

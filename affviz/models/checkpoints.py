@@ -1,10 +1,12 @@
-"""Reading checkpoints saved by the reference training scripts (LASO, IAG-Net, GREAT) into affviz ports.
+"""Checkpoint files into networks: the reference training scripts' files (LASO, IAG-Net, GREAT), and the one strict
+loader that every network's weights go through.
 
 The reference scripts save ``torch.save({'model': state_dict, 'optimizer': ..., 'Epoch': int}, path)``; GREAT's
 comes from a DDP-wrapped model (keys start with ``module.``) and checkpoints written with older ``transformers``
 carry ``*.embeddings.position_ids`` buffers that current RoBERTa no longer saves. :func:`read_checkpoint` applies
-exactly these fixes and nothing else; :func:`load_reference_weights` then loads strictly and, on any mismatch,
-says which keys and shapes differ.
+exactly these fixes and nothing else. :func:`load_weights` is the one place a state dict goes into a network
+(reference ports, default models, the image and text encoders): strict, and on any mismatch it says which keys and
+shapes differ. (Training's resume snapshot restores its own network, still training, with ``load_state_dict``.)
 
 Files are read with ``weights_only=True`` (no arbitrary code from pickles). A file that needs more than tensors and
 plain containers is refused with a message; set ``AFFVIZ_TRUST_CHECKPOINTS=1`` (or pass ``trusted=True``) to read
@@ -16,6 +18,7 @@ import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -23,7 +26,9 @@ from torch import Tensor, nn
 from affviz.core.errors import FormatError
 from affviz.models.registry import ModelError
 
-__all__ = ["load_torch_file", "read_checkpoint", "fix_reference_keys", "load_reference_weights", "TRUST_ENV_VAR"]
+__all__ = ["load_torch_file", "read_checkpoint", "fix_reference_keys", "load_weights", "TRUST_ENV_VAR"]
+
+Net = TypeVar("Net", bound=nn.Module)
 
 TRUST_ENV_VAR = "AFFVIZ_TRUST_CHECKPOINTS"
 _SHOW = 10  # keys listed per kind of mismatch
@@ -123,12 +128,15 @@ def _listing(title: str, items: list[str]) -> str:
     return f"{len(items)} {title}: {shown}{more}"
 
 
-def load_reference_weights(module: nn.Module, state: Mapping[str, Tensor], *, file: str | Path | None,
-                           model: str, fix: str | None = None) -> None:
-    """Load ``state`` into ``module`` strictly; any mismatch raises :class:`ModelError` listing the missing keys,
-    the unexpected keys and the shape mismatches (the first few of each, with counts), naming ``file`` and
-    ``model``; ``fix`` replaces the default hint. The caller's dict is not changed."""
-    own = module.state_dict()
+def load_weights(net: Net, state: Mapping[str, Tensor], *, file: str | Path | None, model: str,
+                 fix: str | None = None) -> Net:
+    """Load ``state`` into ``net`` strictly and return ``net`` in eval mode without gradients (every caller wants
+    a frozen network for inference; training builds its own and never comes here).
+
+    Any mismatch raises :class:`ModelError` listing the missing keys, the unexpected keys and the shape mismatches
+    (the first few of each, with counts), naming ``file`` and ``model``; ``fix`` replaces the default hint (which
+    speaks of reference checkpoints). The caller's dict is not changed."""
+    own = net.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
     shapes = [f"{k} {tuple(state[k].shape)} in the file, {tuple(own[k].shape)} in {model}"
@@ -140,7 +148,8 @@ def load_reference_weights(module: nn.Module, state: Mapping[str, Tensor], *, fi
                          fix=fix or f"is this a checkpoint of {model}, saved by its reference training script? "
                                     "(keys are matched after stripping 'module.' and dropping '*position_ids')")
     try:
-        module.load_state_dict(dict(state), strict=True)
+        net.load_state_dict(dict(state), strict=True)
     except RuntimeError as exc:  # e.g. a non-float tensor where a parameter is expected
         raise ModelError(f"the checkpoint does not load into {model}: {_first_line(exc)}", file=file,
                          fix=fix or f"is this a checkpoint of {model}?") from exc
+    return net.eval().requires_grad_(False)

@@ -120,7 +120,8 @@ class DefaultImageModel:
 
     def __init__(self, checkpoint: str | Path | None = None, *, image_encoder: ImageEncoder | None = None):
         offline()
-        from affviz.models.training import load_checkpoint, load_weights
+        from affviz.models.checkpoints import load_weights
+        from affviz.models.training import load_checkpoint
 
         path = Path(checkpoint) if checkpoint is not None else WEIGHTS
         ckpt = load_checkpoint(path)
@@ -129,7 +130,8 @@ class DefaultImageModel:
             raise AffvizError("the checkpoint has no affordance list in its config", file=path)
         self.meta = ckpt.get("meta", {})
         self.checkpoint = path
-        self.net = load_weights(IAGLite(**self.config), ckpt, path, NAME)
+        self.net = load_weights(IAGLite(**self.config), ckpt["model"], file=path, model=f"the {NAME} network",
+                                fix=f"retrain them with 'affviz train {NAME}'")
         self.image = image_encoder or ImageEncoder()
         self.affordances = list(self.config["affordances"])
         self._lock = threading.Lock()

@@ -61,14 +61,16 @@ class DefaultTextModel:
 
     def __init__(self, checkpoint: str | Path | None = None, *, text_encoder: TextEncoder | None = None):
         offline()
-        from affviz.models.training import load_checkpoint, load_weights
+        from affviz.models.checkpoints import load_weights
+        from affviz.models.training import load_checkpoint
 
         path = Path(checkpoint) if checkpoint is not None else WEIGHTS
         ckpt = load_checkpoint(path)
         self.config = _config(ckpt["config"])
         self.meta = ckpt.get("meta", {})
         self.checkpoint = path
-        self.net = load_weights(PointReferLite(**self.config), ckpt, path, NAME)
+        self.net = load_weights(PointReferLite(**self.config), ckpt["model"], file=path, model=f"the {NAME} network",
+                                fix=f"retrain them with 'affviz train {NAME}'")
         self.text = text_encoder or TextEncoder(n_tokens=self.config["n_tokens"])
         self._lock = threading.Lock()
 

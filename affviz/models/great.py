@@ -296,7 +296,7 @@ class GREATModel:
                         **config) -> GREATModel:
         """A reference checkpoint (DDP keys; ``module.`` stripped) + a RoBERTa folder (``text_encoder``, else
         ``$AFFVIZ_ROBERTA``: config.json + tokenizer files; the weights come from the checkpoint)."""
-        from affviz.models.checkpoints import load_reference_weights, read_checkpoint
+        from affviz.models.checkpoints import load_weights, read_checkpoint
         from affviz.models.roberta import ENV_VAR, load_roberta, resolve_roberta_folder
 
         path = Path(checkpoint)
@@ -311,7 +311,7 @@ class GREATModel:
         hint = ("is this a checkpoint of GREAT (PIADv2), saved by its train.py? If only text_encoder*.text_encoder.* "
                 f"keys differ, the config.json in {folder} (or ${ENV_VAR}) does not describe the checkpoint's "
                 "RoBERTa (roberta-base: hidden 768, 12 layers, vocabulary 50265)")
-        load_reference_weights(net, state, file=path, model="GREAT", fix=hint)
+        load_weights(net, state, file=path, model="GREAT", fix=hint)
         return cls(net, checkpoint=path)
 
     @classmethod

@@ -339,11 +339,10 @@ class IAGNetModel:
     @classmethod
     def from_checkpoint(cls, path: str | Path, **config) -> IAGNetModel:
         """Load a reference checkpoint (``{'model': state_dict, ...}``; ``module.`` stripped) strictly."""
-        from affviz.models.checkpoints import load_reference_weights, read_checkpoint
+        from affviz.models.checkpoints import load_weights, read_checkpoint
 
         state = read_checkpoint(path)
-        net = IAGNet(**{**_infer_config(state), **config})
-        load_reference_weights(net, state, file=path, model="IAG-Net")
+        net = load_weights(IAGNet(**{**_infer_config(state), **config}), state, file=path, model="IAG-Net")
         return cls(net, checkpoint=path)
 
     @classmethod

@@ -321,7 +321,7 @@ class PointReferModel:
     @classmethod
     def from_checkpoint(cls, checkpoint: str | Path, *, text_encoder: str | Path | None = None) -> PointReferModel:
         """A reference checkpoint + a RoBERTa folder (``text_encoder``, else ``$AFFVIZ_ROBERTA``)."""
-        from affviz.models.checkpoints import load_reference_weights, read_checkpoint
+        from affviz.models.checkpoints import load_weights, read_checkpoint
         from affviz.models.roberta import ENV_VAR, load_roberta, resolve_roberta_folder
 
         path = Path(checkpoint)
@@ -336,7 +336,7 @@ class PointReferModel:
         hint = ("is this a checkpoint of PointRefer (LASO), saved by its train.py? If only text_encoder.* keys "
                 f"differ, the config.json in {folder} (or ${ENV_VAR}) does not describe the checkpoint's RoBERTa "
                 "(roberta-base: hidden 768, 12 layers, vocabulary 50265)")
-        load_reference_weights(net, state, file=path, model="PointRefer", fix=hint)
+        load_weights(net, state, file=path, model="PointRefer", fix=hint)
         return cls(net, tokenizer, name=NAME, checkpoint=path)
 
     @classmethod

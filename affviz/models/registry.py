@@ -108,10 +108,17 @@ class ModelSpec:
         _load_builtins()
         if text not in _FACTORIES and is_prediction_folder(text):
             return cls(name=text, predictions=Path(text))
-        name, sep, checkpoint = text.partition("=")
-        if sep and not checkpoint:
+        name, checkpoint = cls.split(text)
+        if checkpoint == "":
             raise ModelError(f"{text!r} names no checkpoint after '='", fix=f"give {name}=PATH/TO/checkpoint.pt")
-        return cls(name=name, checkpoint=Path(checkpoint) if sep else None)
+        return cls(name=name, checkpoint=Path(checkpoint) if checkpoint is not None else None)
+
+    @staticmethod
+    def split(text: str) -> tuple[str, str | None]:
+        """``NAME=PATH`` as (``NAME``, ``PATH``), or (``text``, None) without ``=``. Pure: it reads neither the disk
+        nor the registry, so the page's *Add a model* checks a typed path against the allowed folders first."""
+        name, sep, path = text.partition("=")
+        return name, (path if sep else None)
 
     @property
     def label(self) -> str:

@@ -148,7 +148,8 @@ def save_checkpoint(path: Path, net: torch.nn.Module, config: dict, epoch: int, 
 
 
 def load_checkpoint(path: Path) -> dict:
-    """A default-model checkpoint (tensors and plain data only: ``weights_only``)."""
+    """A default-model checkpoint, the whole dict (its ``config`` builds the network; the weights then go in with
+    :func:`affviz.models.checkpoints.load_weights`). Tensors and plain data only: ``weights_only``."""
     path = Path(path)
     if not path.is_file():
         raise AffvizError("the model weights are missing", file=path,
@@ -158,19 +159,9 @@ def load_checkpoint(path: Path) -> dict:
     except FormatError as exc:
         raise AffvizError(f"cannot read the checkpoint: {exc.problem}", file=path,
                           fix="retrain it with 'affviz train NAME'") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict) or "config" not in ckpt:
         raise AffvizError("not an affviz default-model checkpoint (no 'model' / 'config')", file=path)
     return ckpt
-
-
-def load_weights(net, ckpt: dict, path: Path, name: str):
-    """``ckpt['model']`` into ``net`` strictly, then eval mode without gradients; a clear error when it does not fit."""
-    try:
-        net.load_state_dict(ckpt["model"], strict=True)
-    except RuntimeError as exc:
-        raise AffvizError(f"the weights do not fit the {name} network ({exc})", file=path,
-                          fix=f"retrain them with 'affviz train {name}'") from exc
-    return net.eval().requires_grad_(False)
 
 
 def load_resume_snapshot(path: Path) -> dict:

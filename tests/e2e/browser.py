@@ -308,6 +308,7 @@ class AffvizPage:
         track = self.page.locator(f"xpath=//label[normalize-space()='{label}']/following::*"
                                   "[contains(@class,'mantine-Slider-track')][1]")
         old = thumb.get_attribute("aria-valuenow")
+        track.scroll_into_view_if_needed()   # a folder low in the panel: a click off the viewport is lost
         box = track.bounding_box()
         self.page.mouse.click(box["x"] + fraction * box["width"], box["y"] + box["height"] / 2)
         self.page.wait_for_function("([el, old]) => el.getAttribute('aria-valuenow') !== old",

@@ -1,0 +1,24 @@
+<?xml version="1.0" ?>
+<robot name="sh3d_ibook">
+  <link name="base"/>
+  <link name="link_0">
+    <visual name="link_0"><origin xyz="0 0 0"/><geometry><mesh filename="textured_objs/link_0.obj"/></geometry></visual>
+    <collision name="link_0_collision_0"><origin xyz="0 0 0"/><geometry><mesh filename="textured_objs/link_0_collision_0.obj"/></geometry></collision>
+  </link>
+  <link name="link_1">
+    <visual name="link_1"><origin xyz="0 0 0"/><geometry><mesh filename="textured_objs/link_1.obj"/></geometry></visual>
+    <collision name="link_1_collision_0"><origin xyz="0 0 0"/><geometry><mesh filename="textured_objs/link_1_collision_0.obj"/></geometry></collision>
+  </link>
+  <joint name="joint_0" type="fixed">
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+    <child link="link_0"/>
+    <parent link="base"/>
+  </joint>
+  <joint name="joint_1" type="revolute">
+    <origin xyz="-0.083032 -4.7e-05 0.014318" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/>
+    <child link="link_1"/>
+    <parent link="link_0"/>
+    <limit lower="0" upper="1.852" effort="100" velocity="1"/>
+  </joint>
+</robot>
