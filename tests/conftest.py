@@ -54,6 +54,10 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_security.py::test_read_image_checks_pixels_before_decoding",  # 5 s
     "tests/test_security.py::test_the_operator_allows_folders_and_code_explicitly",  # 12 s
     "tests/test_serve.py::test_the_page_opens_while_a_model_loads_and_its_pane_says_so",  # 5 s
+    # Whole files: each test trains an actionability model (or shares a module fixture that does), 5-30 s each.
+    "tests/test_maal.py",
+    "tests/test_where2act.py",
+    "tests/test_actionability_cli.py",
     # Wall seconds of the slowest case under load (the cut at 2 s), measured 2026-12-17 evening.
     "tests/test_format_partnet.py::test_affviz_info_runs_on_the_demo_without_loading_physics",  # 4 s
     "tests/test_articulated_record.py::test_a_killed_run_resumes_to_the_records_of_an_unstopped_parallel_one",  # 30 s
@@ -88,6 +92,9 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_port_pointrefer.py::test_predict_draws_the_starts_as_the_reference_after_seed_torch",  # 2 s
     "tests/test_port_pointrefer.py::test_threads_share_one_model",  # 5 s
     "tests/test_ports_cli.py::test_missing_text_encoder_says_what_to_place_where",  # 4 s
+    "tests/test_security.py::test_add_a_model_from_the_page_runs_no_code_and_tells_nothing_about_paths",  # 13 s
+    "tests/test_security.py::test_the_author_field_cannot_impersonate",  # 13 s
+    "tests/test_port_great.py::test_checkpoint_and_roberta_are_required",  # 6 s (its fixture builds GREAT)
     "tests/test_security.py::test_a_token_set_by_the_operator_is_needed_on_loopback_too",  # 2 s
     "tests/test_security.py::test_a_websocket_from_another_origin_gets_nothing",  # 3 s
     "tests/test_security.py::test_beyond_loopback_the_page_and_websocket_need_the_token",  # 6 s
