@@ -645,3 +645,20 @@ def load_net(net: nn.Module, ckpt: dict, path: str | Path, kind: str) -> nn.Modu
 
     return load_weights(net, ckpt["model"], file=path, model=kind,
                         fix=f"retrain it: train_actionability({kind!r}, ...)")
+
+
+def build_net(net_class: Callable[[dict], nn.Module], defaults: dict, checkpoint: str | Path | None, kind: str,
+              config: dict) -> tuple[Any, dict, dict]:
+    """(network, config, checkpoint dict) for a model factory: built from ``defaults`` + ``config`` and seeded 0,
+    untrained without a ``checkpoint`` (for tests; the dict is then empty), else from the file's config with its
+    weights loaded."""
+    if checkpoint is None:
+        cfg = {**defaults, **config}
+        with seeded(0):
+            return net_class(cfg), cfg, {}
+    ckpt = load_actionability(checkpoint, kind)
+    cfg = {**defaults, **ckpt["config"]}
+    with seeded(0):
+        net = net_class(cfg)
+    load_net(net, ckpt, checkpoint, kind)
+    return net, cfg, ckpt

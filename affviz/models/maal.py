@@ -71,12 +71,11 @@ from affviz.models.actionability import (
     PointBackbone,
     _point_index,
     backbone_config,
+    build_net,
     cloud_key,
     fit_network,
     frame_from_vector,
     frames_batch,
-    load_actionability,
-    load_net,
     map_rows,
     point_features,
     prepare,
@@ -370,15 +369,7 @@ def validation_errors(model: MAAL, samples: list) -> tuple[np.ndarray, np.ndarra
 def create(checkpoint: str | Path | None = None, **config) -> MAAL:
     """MAAL (Liu et al.): MME encoder, action memory and decoder, KNN on reconstruction errors; trained weights
     from ``checkpoint`` (else untrained, for tests)."""
-    if checkpoint is None:
-        cfg = {**MAAL_DEFAULTS, **config}
-        with seeded(0):
-            return MAAL(MAALNet(cfg), cfg)
-    ckpt = load_actionability(checkpoint, NAME)
-    cfg = {**MAAL_DEFAULTS, **ckpt["config"]}
-    with seeded(0):
-        net = MAALNet(cfg)
-    load_net(net, ckpt, checkpoint, NAME)
+    net, cfg, ckpt = build_net(MAALNet, MAAL_DEFAULTS, checkpoint, NAME, config)
     extra = ckpt.get("extra") or {}
     knn, phi = extra.get("knn"), extra.get("phi_knn")
     return MAAL(net, cfg, KNNScorer.from_state(knn) if knn else None,

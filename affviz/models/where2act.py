@@ -38,11 +38,10 @@ from affviz.models.actionability import (
     PointBackbone,
     _point_index,
     backbone_config,
+    build_net,
     fit_network,
     frame,
     frames_batch,
-    load_actionability,
-    load_net,
     map_rows,
     point_features,
     prepare,
@@ -214,15 +213,7 @@ def train_critic(samples: list, validation: list, *, epochs: int, seed: int, pro
 def create(checkpoint: str | Path | None = None, **config) -> Where2ActCritic:
     """Where2Act-style critic: PointNet++ point features + critic MLP on [feature, direction, up]; trained weights
     from ``checkpoint`` (else untrained, for tests)."""
-    if checkpoint is None:
-        cfg = {**CRITIC_DEFAULTS, **config}
-        with seeded(0):
-            return Where2ActCritic(CriticNet(cfg), cfg)
-    ckpt = load_actionability(checkpoint, NAME)
-    cfg = {**CRITIC_DEFAULTS, **ckpt["config"]}
-    with seeded(0):
-        net = CriticNet(cfg)
-    load_net(net, ckpt, checkpoint, NAME)
+    net, cfg, _ = build_net(CriticNet, CRITIC_DEFAULTS, checkpoint, NAME, config)
     return Where2ActCritic(net, cfg)
 
 
