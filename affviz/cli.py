@@ -225,7 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     s.add_argument("--port", type=int, default=8080)
     s.add_argument("--model", action="append", default=None, metavar="MODEL",
-                   help=MODEL_HELP + "; default: default-text and default-image")
+                   help=MODEL_HELP + "; default: default-text and default-image, except on articulated "
+                                     "(partnet) data: no grounding model, the MAAL actionability pane beside the GT")
     s.add_argument("--read-only", action="store_true", help="refuse every edit")
     s.add_argument("--token", default=None,
                    help="the secret the page's address must carry (?token=...); default $AFFVIZ_TOKEN, else a "

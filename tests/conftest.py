@@ -101,6 +101,7 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_security.py::test_names_reach_the_markdown_escaped",  # 8 s
     "tests/test_serve.py::test_serve_prints_url_serves_page_and_stops_on_ctrl_c",  # 2 s
     "tests/test_trust_store.py::test_temp_files_of_a_live_writer_are_left_alone",  # 3 s
+    "tests/test_actions_panel.py::test_try_it_plays_the_pull_and_leaves_the_drawer_out",  # 5 s wall (SAPIEN, 20 fps)
 })
 
 

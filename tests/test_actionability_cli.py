@@ -96,8 +96,14 @@ def test_eval_prints_maal_tables_and_json_per_primitive_and_split(dataset, train
     # train cat.: the 4 held-out trials (2 succeeded); test cat.: all 20 (10 succeeded)
     assert rows["pulling", "train", "maal"]["trials"] == 4 and rows["pulling", "train", "maal"]["positives"] == 2
     assert rows["pulling", "test", "maal"]["trials"] == 20 and rows["pulling", "test", "maal"]["positives"] == 10
-    # random-actions says 0.5 everywhere: every trial predicted successful, F1 = 2p / (1 + p) with p = 1/2
-    assert rows["pulling", "test", "random-actions"]["f_score"] == pytest.approx(100 * 2 * 0.5 / 1.5)
+    # the all-positive reference (every trial predicted successful): F1 = 2p / (1 + p) with p = 1/2, on every row
+    for r in rows.values():
+        p = r["positives"] / r["trials"]
+        assert r["all_positive_f"] == pytest.approx(100 * 2 * p / (1 + p))
+    assert rows["pulling", "test", "random-actions"]["all_positive_f"] == pytest.approx(100 * 2 * 0.5 / 1.5)
+    assert text.count("(all positive) ") == 2   # one reference line per block (the footnote has "(all positive):")
+    # random-actions' likelihood is a coin: on 20 trials it is not the all-positive classifier
+    assert rows["pulling", "test", "random-actions"]["recall"] < 100.0
     for r in rows.values():
         assert 0.0 <= r["f_score"] <= 100.0 and r["executed"] == 1 and 0.0 <= r["sample_success"] <= 100.0
     assert report["threshold"] == 0.5 and report["protocol"]["reduced"] is True

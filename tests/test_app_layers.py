@@ -24,6 +24,7 @@ LAYER = {
     "tab": 8,                                        # one browser tab
     "edit_panel": 7, "ask_panel": 7, "metrics_panel": 7, "export": 7, "urlstate": 7,   # the tab's parts
     "parts_panel": 7,                                # the tab's Parts folder (articulated samples)
+    "actions_panel": 7,                              # the tab's Actions folder (actionability, proposals, Try it)
     "edit_tools": 6, "edit_saving": 6,               # the edit panel's parts
     "tables": 6,                                     # the dataset metrics, computed (the metrics panel draws them)
     "edit_host": 5,                                  # the edit panel's door to its tab (protocols)

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -246,6 +247,8 @@ def test_the_ground_truth_is_high_at_the_drawer_handle_and_zero_on_the_fixed_bod
     assert near_handle.sum() > 5 and back.values[near_handle].mean() > 0.3
     assert back.values[body].max() == 0.0
     assert not list(d.glob("40417/actionability/.*"))      # no temp file left behind
+    with zipfile.ZipFile(back.path) as z:                  # stored compressed, as the demo's (about 10x smaller)
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
     labels = stored_labels(ds, "40417")                    # the channels a viewer shows, named by the primitive
     assert list(labels) == ["pulling"] and np.array_equal(labels["pulling"].values, m.values)
 

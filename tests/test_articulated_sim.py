@@ -142,3 +142,23 @@ def test_a_mesh_sapien_cannot_read_names_the_urdf(tmp_path):
     with pytest.raises(FormatError, match=r"mobility.urdf entry link 'link_0': SAPIEN made only 4 of its 5 "
                                           r"collision shapes; textured_objs/drawer_handle.obj \(fewer than 4"):
         ArticulationSim(folder)
+
+
+def test_a_traced_pull_is_the_same_interaction_with_its_motion_frame_by_frame(sim):
+    """interact_traced (the viewer's Try it) records the drawer coming out steadily, from the start state to the
+    Interaction's end state, and changes nothing of the Interaction itself (recorded results stay identical)."""
+    plain = sim.interact(DRAWER_HANDLE_POINT, INTO_FRONT, (0, 0, 1), "pulling")
+    traced, trace = sim.interact_traced(DRAWER_HANDLE_POINT, INTO_FRONT, (0, 0, 1), "pulling", every=25)
+    assert traced == plain and traced.success
+    assert trace.joint_names == sim.joint_names and trace.steps[0] == 0 and trace.steps[-1] == plain.steps
+    assert all(b - a == 25 for a, b in zip(trace.steps, trace.steps[1:-1]))
+    drawer = [q[I_DRAWER] for q in trace.qpos]
+    assert trace.qpos[0] == plain.qpos_before and trace.qpos[-1] == plain.qpos_after
+    assert all(b >= a - 1e-4 for a, b in zip(drawer, drawer[1:])) and drawer[-1] - drawer[0] > 0.03
+    tips = np.asarray(trace.tips)
+    # the fingertips start 3.8 cm before the handle (palm 15 cm back, tips 11.2 cm ahead of it), reach 1.2 cm past
+    # it, and come back out with the drawer
+    assert np.allclose(tips[0], np.add(DRAWER_HANDLE_POINT, (0.038, 0, 0)), atol=2e-3)
+    assert tips[:, 0].min() < DRAWER_HANDLE_POINT[0] - 0.005 and tips[-1, 0] > DRAWER_HANDLE_POINT[0] + 0.03
+    with pytest.raises(AffvizError, match="every"):
+        sim.interact_traced(DRAWER_HANDLE_POINT, INTO_FRONT, (0, 0, 1), "pulling", every=0)

@@ -90,6 +90,9 @@ class FakeTab:
     def ground_now(self):
         self.calls.append(("ground_now",))
 
+    def hold_rest_pose(self, editing):
+        self.calls.append(("hold_rest_pose", editing))
+
 
 @pytest.fixture
 def server():
@@ -217,3 +220,18 @@ def test_app_broadcast_saved_tells_every_other_tab_once(tmp_path):
     app.broadcast_saved("s", "grasp", "ana saved version 2", source=app.tabs[1])
     assert heard == {1: [], 2: [], 3: [("s", "grasp", "ana saved version 2")]}
     assert app._task_index is None   # which samples are labelled for what is asked again
+
+
+def test_editing_holds_the_object_at_rest_through_its_host(tab):
+    """The brush works on the stored points (the object at rest): the panel tells its host when editing starts,
+    before the first stroke, and when it stops (the Parts sliders are held at rest in between)."""
+    panel = EditPanel(tab)
+    settle(tab, panel)
+    assert not [c for c in tab.calls if c[0] == "hold_rest_pose"]
+    panel.run(panel.enable, redraw=False)
+    settle(tab, panel)
+    assert [c for c in tab.calls if c[0] == "hold_rest_pose"] == [("hold_rest_pose", True)]
+    panel.run(panel.disable, redraw=False)
+    settle(tab, panel)
+    assert [c for c in tab.calls if c[0] == "hold_rest_pose"] == [("hold_rest_pose", True), ("hold_rest_pose", False)]
+    panel.close()

@@ -239,6 +239,51 @@ def test_knn_scorer():
         KNNScorer([np.nan], [True])
 
 
+def test_balanced_knn_vote_is_half_at_the_base_rate():
+    # 40 successes in 200 errors (20 %); the k = 20 windows below hold 50 %, 20 % (the base rate), 40 % and 0 %
+    labels = np.zeros(200, bool)
+    labels[0:10] = True                           # window 0..19: 10 of 20
+    labels[[20, 25, 30, 35]] = True               # window 20..39: 4 of 20
+    labels[60:76:2] = True                        # window 60..79: 8 of 20
+    labels[180:198] = True                        # the rest, outside every window (140..159: none)
+    assert labels.sum() == 40
+    errors = np.arange(200.0)
+    plain = KNNScorer(errors, labels, k=20)
+    fair = KNNScorer(errors, labels, k=20, balanced=True)
+    assert not plain.balanced and fair.balanced and fair.k == 20
+    x = [4.5, 29.5, 69.5, 150.0]                  # windows: 0..19 (10 of 20), 20..39 (4), 60..79 (8), none
+    p, b = plain(x), fair(x)
+    np.testing.assert_allclose(p, [0.5, 0.2, 0.4, 0.0])
+    # s / P against f / N with P = 40, N = 160: the base rate (4 of 20) gives exactly 0.5
+    np.testing.assert_allclose(b, [(10 / 40) / (10 / 40 + 10 / 160), 0.5, (8 / 40) / (8 / 40 + 12 / 160), 0.0],
+                               rtol=1e-6)
+    assert b[2] > 0.5 > p[2]                      # successes over-represented: >= 0.5 only when balanced
+    assert (np.diff(fair(np.linspace(0, 199, 400))) != 0).any()
+    back = KNNScorer.from_state(fair.state())
+    assert back.balanced and back.k == 20
+    np.testing.assert_array_equal(back(x), b)
+    old_state = {k: v for k, v in plain.state().items() if k != "balanced"}   # a checkpoint from before
+    assert not KNNScorer.from_state(old_state).balanced
+    assert not KNNScorer(errors, np.ones(200), balanced=True).balanced     # one class: the plain vote
+
+
+def test_trained_maal_sigma_knn_is_balanced_and_holds_the_training_failures(trained):
+    model, samples = trained["result"]["model"], trained["samples"]
+    train, val = split_validation(samples, 0.2, 0)
+    failures = sum(not s[4] for s in train)
+    assert failures > 0
+    assert model.knn.balanced and len(model.knn.errors) == len(val) + failures
+    assert trained["result"]["knn_samples"] == len(val) + failures
+    assert not model.phi_knn.balanced and len(model.phi_knn.errors) == len(val)   # φ: validation, plain vote
+    # a quarter of the samples succeed: the balanced σ predicts some successes at 0.5, more often right than 1 in 4
+    test = make_samples(3, n_objects=2, n_samples=80)
+    s = np.array([model.success(p, i, d, u) for p, i, d, u, _, _ in test])
+    y = np.array([t[4] for t in test])
+    predicted = s >= 0.5
+    print("predicted", predicted.sum(), "of", len(s), "precision", y[predicted].mean(), "base rate", y.mean())
+    assert predicted.any() and y[predicted].mean() > y.mean()
+
+
 def test_maal_needs_successes(one_thread):
     samples = [s[:4] + (False,) + s[5:] for s in make_samples(2, n_objects=2, n_samples=40)]
     with pytest.raises(AffvizError, match="successful interactions"):

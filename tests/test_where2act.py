@@ -13,6 +13,7 @@ from affviz.core.errors import AffvizError
 from affviz.models.actionability import (
     ActionabilityModel,
     create_actionability_model,
+    random_frames,
     save_actionability,
     train_actionability,
 )
@@ -98,10 +99,28 @@ def test_random_actions_baseline():
     d, u, s = model.proposals(pts, 4, 50, seed=1)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
     np.testing.assert_allclose((d * u).sum(1), 0, atol=1e-5)
-    assert (s == 0.5).all() and abs(d.mean(0)).max() < 0.35   # spread over the sphere
-    d2, _, _ = model.proposals(pts, 4, 50, seed=1)
+    assert abs(d.mean(0)).max() < 0.35   # spread over the sphere
+    assert ((0 <= s) & (s < 1)).all() and s.std() > 0.15 and len(np.unique(s)) == 50   # a coin, not 0.5
+    d2, _, s2 = model.proposals(pts, 4, 50, seed=1)
     np.testing.assert_array_equal(d, d2)
-    assert model.success(pts, 4, d[0], u[0]) == 0.5
+    np.testing.assert_array_equal(s, s2)
+    assert model.success(pts, 4, d[0], u[0], seed=1) == s[0]
+
+
+def test_random_actions_likelihood_is_a_seeded_coin_per_point_and_pose():
+    model = create_actionability_model("random-actions")
+    pts, _ = make_object(np.random.default_rng(1))
+    d, u = random_frames(4000, np.random.default_rng(3))
+    at = np.arange(4000) % len(pts)
+    s = model.success_batch(pts, at, d, u, seed=7)
+    assert s.shape == (4000,) and s.dtype == np.float32 and ((0 <= s) & (s < 1)).all()
+    assert abs(s.mean() - 0.5) < 0.02 and abs(s.std() - np.sqrt(1 / 12)) < 0.02   # uniform on [0, 1)
+    assert 0.45 < (s >= 0.5).mean() < 0.55   # at the 0.5 threshold: a fair coin, not all-positive
+    np.testing.assert_array_equal(s, model.success_batch(pts, at, d, u, seed=7))          # deterministic
+    np.testing.assert_array_equal(s, model.success_batch(pts, pts[at], d, 2 * u, seed=7))  # a point = its index
+    assert (s != model.success_batch(pts, at, d, u, seed=8)).mean() > 0.99                  # another seed
+    assert model.success(pts, int(at[5]), d[5], u[5], seed=7) == s[5]
+    assert np.corrcoef(s[:-1], s[1:])[0, 1] < 0.05
 
 
 def test_critic_checkpoint_round_trip_is_bitwise(trained, tmp_path):

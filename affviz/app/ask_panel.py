@@ -43,6 +43,7 @@ __all__ = ["AskHost", "AskPanel", "Answer", "MAX_UPLOAD", "draw_boxes"]
 MAX_UPLOAD = 20 * 1024 * 1024
 UPLOADED = "(uploaded image)"
 FROM_TEXT = "(folder or module:factory below)"
+NO_METRICS = "Metrics appear once a model has answered."   # the Metrics folder before any answer
 # Enter in the Question box presses Ground. viser's hotkeys skip text fields, and a form's submit could overtake the
 # field's last keystroke (the panel keeps only the newest pending message), so a page script clicks the button once
 # the field's value has gone out. The Html widget sets innerHTML, which runs no <script>: an image's onerror does.
@@ -72,6 +73,21 @@ def _fmt_metrics(m: dict | None) -> str:
     f = lambda k: format_metric(k, m[k], short=True)  # noqa: E731
     # Two short lines: a pane label must stay narrower than the pane pitch.
     return f"AUC {f('auc')} · aIoU {f('aiou')}\nSIM {f('sim')} · MAE {f('mae')}"
+
+
+# The action primitives' gerunds (Where2Act's names: "pulling", "pushing-left"), said as a verb in a question.
+GERUND_VERBS = {"pushing": "push", "pulling": "pull"}
+
+
+def default_question(affordance: str, object_class: str) -> str:
+    """The question offered when the dataset has none for the pair: "Where would you grasp this Mug?"; a primitive
+    gerund as its verb ("pulling-up" → "Where would you pull up this StorageFurniture?")."""
+    first, _, rest = affordance.partition("-")
+    if first in GERUND_VERBS:
+        verb = " ".join([GERUND_VERBS[first], *rest.split("-")]).strip()
+    else:   # as before: the other affordances' names ("wrap_grasp" → "wrap grasp")
+        verb = affordance.replace("_", " ")
+    return f"Where would you {verb} this {object_class}?"
 
 
 def _wrap(text: str, width: int = 34, lines: int = 3) -> str:
@@ -199,7 +215,7 @@ class AskPanel:
         qs = s.questions.get(aff) or []
         # Programmatic: the lists' callbacks (which would ask again) ignore these assignments.
         self.questions.options = tuple(qs) or ("(no dataset questions for this pair)",)
-        self.question.value = qs[0] if qs else f"Where would you {aff.replace('_', ' ')} this {s.object_class}?"
+        self.question.value = qs[0] if qs else default_question(aff, s.object_class)
         images = self.app.images_for(s, aff)
         self._image_list = images
         labels = [f"{i + 1}. {img.affordance} · {img.path.name}" for i, img in enumerate(images)]
@@ -480,7 +496,7 @@ class AskPanel:
             f = lambda v, sc, d: "–" if np.isnan(v) else f"{v * sc:.{d}f}"  # noqa: E731
             rows.append(f"| {md_escape(name)} | {f(m['auc'], 100, 1)} | {f(m['aiou'], 100, 1)} | {f(m['sim'], 1, 3)} | "
                         f"{f(m['mae'], 1, 3)} | {a.latency_ms:.0f} |")
-        return "\n".join(rows) if len(rows) > 2 else "Metrics appear once a model has answered."
+        return "\n".join(rows) if len(rows) > 2 else NO_METRICS
 
     def point_rows(self, i: int, gt: np.ndarray | None) -> list[str]:
         """The point readout's rows of the answers: each one's value at point ``i`` and its difference to ``gt``."""

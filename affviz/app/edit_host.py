@@ -100,6 +100,11 @@ class EditHost(Protocol):
     def redraw(self) -> None:
         """Redraw every pane and the metrics."""
 
+    def hold_rest_pose(self, editing: bool) -> None:
+        """Editing started (True) or stopped. Labels are stored, and edited, on the points as stored (the object at
+        rest): at the start an articulated object goes back to that pose and its joint sliders stay disabled until
+        editing stops."""
+
     # --- messages and navigation -------------------------------------------------------------------------------
     def notify(self, title: str, body: str, *, error: bool = False) -> None: ...
 

@@ -254,6 +254,7 @@ class EditPanel:
             host.notify("Cannot edit these labels", str(exc), error=True)
             return False
         if not self.enabled:
+            host.hold_rest_pose(True)   # the brush works on the stored (rest-pose) points: show the object there
             self.enabled = True
             self.tools.start()
         self._show_tools(True)
@@ -265,9 +266,12 @@ class EditPanel:
         """Stop editing (without asking: see :meth:`_stop`). Unsaved values stay in the drafts table and are
         offered back the next time this channel is shown."""
         self.ctl.close()
+        was = self.enabled
         self.enabled = False
         self.tools.stop()
         self._show_tools(False)
+        if was:
+            self.host.hold_rest_pose(False)
         self.changed()
 
     def _show_tools(self, on: bool) -> None:

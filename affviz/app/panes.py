@@ -147,10 +147,12 @@ def surface(points: np.ndarray, mesh: tuple[np.ndarray, np.ndarray] | None) -> t
 
 
 class Panes:
-    def __init__(self, client: viser.ClientHandle, *, up: str = "+z"):
+    def __init__(self, client: viser.ClientHandle, *, up: str = "+z", front: str = "", view_turn: float = 0.0):
         self.client = client
         self.up = up
         self._axis = {"+z": 2, "-z": 2, "+y": 1, "-y": 1, "+x": 0, "-x": 0}.get(up, 2)
+        self.front = front            # the way the objects face ("": the usual front for this up axis)
+        self.view_turn = float(view_turn)   # degrees the default view turns from the front towards the side
         self._order: list[str] = []
         self._views: dict[str, View] = {}
         self._points: np.ndarray | None = None
@@ -171,6 +173,7 @@ class Panes:
         self._object_pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.latencies: deque[float] = deque(maxlen=2000)  # ms: a camera message's arrival → its pane poses queued
         self._light: viser.AmbientLightHandle | None = None
+        self._marked: int | None = None      # the point the readout's cross is on
         self._lock = threading.RLock()
         client.camera.on_update(self._on_camera)
 
@@ -211,6 +214,8 @@ class Panes:
                     h["mesh"].vertices = self._mesh[0]
                 if "surface" in h:
                     h.pop("surface").remove()
+                if "marker" in h and self._marked is not None and self._marked < len(self._points):
+                    h["marker"].position = self._points[self._marked].astype(np.float64)
 
     # --- drawing -----------------------------------------------------------------------------------------
     def colors_of(self, view: View, style: Style) -> np.ndarray:
@@ -338,6 +343,7 @@ class Panes:
         ih, iw = src.shape[:2]
         if name == "legend":
             lh = place.get("legend_size", (0.1, 0.1))[1]
+            lh = min(lh, place.get("legend_max_w", np.inf) * ih / iw)
             return lh * iw / ih, lh
         side = place.get("thumb_side", 0.5)
         return (side, side * ih / iw) if iw >= ih else (side * iw / ih, side)
@@ -386,6 +392,7 @@ class Panes:
                 cam_position=pos[i], cam_wxyz=turn[i],
                 label=local(c.cx, c.label_y - 9), line=0.85 * lay.LINE_PX * unit,
                 legend=local(c.cx, c.legend_y), legend_size=(lay.LEGEND_PX * 0.55 * unit, lay.LEGEND_PX * 0.55 * unit),
+                legend_max_w=(c.x1 - c.x0 - 8) * unit,   # a long parts legend shrinks to its cell (no overlap)
                 thumb=local(c.x1 - lay.thumb_px(c) / 2 - 4, c.label_y - 0.5 * lay.LABEL_LINES * lay.LINE_PX),
                 thumb_side=lay.thumb_px(c) * unit,
                 flat=tuple(back.wxyz))
@@ -487,19 +494,28 @@ class Panes:
     def _up_vector(self) -> np.ndarray:
         return np.eye(3)[self._axis] * (-1.0 if self.up.startswith("-") else 1.0)
 
+    def _front_vector(self) -> np.ndarray:
+        """The way the objects face: the dataset's ``front`` where it is a level axis, else the usual one (-y for
+        z-up and x-up, +z for y-up)."""
+        axis = {"x": 0, "y": 1, "z": 2}.get(self.front[1:2])
+        if self.front[:1] in "+-" and axis is not None and axis != self._axis:
+            return np.eye(3)[axis] * (-1.0 if self.front.startswith("-") else 1.0)
+        return {0: np.array([0.0, -1.0, 0.0]), 1: np.array([0.0, 0.0, 1.0]), 2: np.array([0.0, -1.0, 0.0])}[self._axis]
+
     def _view_direction(self, which: str) -> np.ndarray:
         """Where the camera looks from for a preset (unit vector from the object towards the camera)."""
         up = self._up_vector()
-        front = {0: np.array([0.0, -1.0, 0.0]), 1: np.array([0.0, 0.0, 1.0]), 2: np.array([0.0, -1.0, 0.0])}[self._axis]
-        side = np.cross(front, up) * -1.0
+        front = self._front_vector()
+        side = np.cross(front, up) * -1.0   # the front turned 90 degrees about up
         if which == "front":
             d = front
         elif which == "side":
             d = side
         elif which == "top":
             d = up + 0.02 * front   # not exactly along up: the orbit needs a defined "up on screen"
-        else:                        # the default: from the front, a little above
-            d = front + 0.36 * up
+        else:                        # the default: from the front (turned view_turn towards the side), a little above
+            t = np.radians(self.view_turn)
+            d = (front if t == 0.0 else np.cos(t) * front + np.sin(t) * side) + 0.36 * up
         return d / np.linalg.norm(d)
 
     @_serialised
@@ -556,7 +572,8 @@ class Panes:
 
     @_serialised
     def mark(self, index: int | None) -> None:
-        """A cross on point ``index`` in every pane (None: remove it)."""
+        """A cross on point ``index`` in every pane (None: remove it); it moves with the point (posing)."""
+        self._marked = index
         for key, h in self._handles.items():
             if "marker" in h:
                 h.pop("marker").remove()

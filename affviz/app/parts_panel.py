@@ -56,6 +56,9 @@ class PartsHost(Protocol):
     def to_shown(self, points: np.ndarray) -> np.ndarray:
         """Object coordinates (as stored) → the panes' drawing frame."""
 
+    def object_posed(self) -> None:
+        """The sliders posed the object anew (what depends on the pose follows: the actionability maps)."""
+
 
 class PartsPanel:
     """The Parts folder of one tab. Created by the tab where the folder goes in the page."""
@@ -66,6 +69,7 @@ class PartsPanel:
         self.art: Articulation | None = None
         self.sliders: dict[str, viser.GuiSliderHandle] = {}
         self._axes: list = []
+        self.editing = False   # the tab is editing labels: the object stays at rest (see hold_rest)
         self.folder = gui.add_folder("Parts", visible=False)
         with self.folder:
             self.colour = gui.add_checkbox("Colour by part", False, hint="each part its own colour, in a pane of "
@@ -117,12 +121,32 @@ class PartsPanel:
         gui, g = self.host.client.gui, self.host.guarded
         with self.folder:
             for sl in self.art.sliders:
-                h = gui.add_slider(sl.label, sl.lower, sl.upper, sl.step, sl.rest,
+                h = gui.add_slider(sl.label, sl.lower, sl.upper, sl.step, sl.rest, disabled=self.editing,
                                    hint=f"joint {sl.joint}: {sl.lower:g} to {sl.upper:g}")
                 h.on_update(g(lambda _: self.host.executor.latest(self._pose_latest)))
                 self.sliders[sl.joint] = h
-        self.note.content = (f"{len(self.art.sliders)} movable joint{'s' if len(self.art.sliders) != 1 else ''}: "
-                             "a slider poses the object in every pane.")
+        self._write_note()
+
+    def _write_note(self) -> None:
+        if self.art is None:
+            return
+        n = len(self.art.sliders)
+        self.note.content = (f"{n} movable joint{'s' if n != 1 else ''}: " + (
+            "**at rest while editing labels** (the pose they are stored at, where the brush works); the sliders "
+            "come back when editing stops." if self.editing else "a slider poses the object in every pane."))
+
+    def hold_rest(self, editing: bool) -> None:
+        """Editing labels started (True) or stopped. Labels are stored on the points at rest, so while editing the
+        object is shown there: the sliders go back to rest and stay disabled until editing stops; the note says
+        so. Runs on the tab's executor."""
+        self.editing = editing
+        if self.art is not None and editing:
+            rest = {sl.joint: sl.rest for sl in self.art.sliders}
+            if any(abs(v - rest[j]) > 1e-12 for j, v in self.joint_values().items()):
+                self.set_values(rest)
+        for h in self.sliders.values():
+            h.disabled = editing
+        self._write_note()
 
     def _values_by_slider(self):
         if self.art is None:
@@ -148,6 +172,15 @@ class PartsPanel:
         values = self.joint_values()
         self.host.move_object(art.points(values), art.mesh_vertices(values))
         self._draw_axes()
+        self.host.object_posed()
+
+    def set_values(self, values: dict[str, float]) -> None:
+        """Put the sliders at ``values`` (joint → rad or m; others stay) and pose the object there (a trial's end
+        state). Programmatic: the sliders' callbacks ignore it. Runs on the tab's executor."""
+        for joint, v in values.items():
+            if joint in self.sliders:
+                self.sliders[joint].value = float(v)
+        self._pose()
 
     # --- the joint axes ----------------------------------------------------------------------------------
     def _remove_axes(self) -> None:

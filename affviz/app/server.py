@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,29 @@ from affviz.paths import DEMO_DATASET
 
 viser_patches.install()   # before any viser server: messages are queued from threads
 
-DEFAULT_MODELS = ("default-text", "default-image")
+DEFAULT_MODELS = ("default-text", "default-image")   # the 3D grounding models answering when no --model is given
+DEFAULT_ACTIONABILITY = ("maal",)   # the Actions panes on at the start for articulated data (bundled weights)
+
+
+@dataclass(frozen=True)
+class StartingPanes:
+    """What a tab shows when it opens: the grounding models answering (Ask) and the actionability panes on
+    (Actions)."""
+
+    models: tuple[str, ...]
+    actionability: tuple[str, ...] = ()
+
+
+def starting_panes(dataset: Dataset, models: list[str] | None) -> StartingPanes:
+    """The one place the default panes are chosen. ``--model`` given: those models answer, as always. Without it,
+    the grounding models (trained on mugs and chairs, asked by question or image) answer — except on a dataset of
+    articulated objects only (the ``partnet`` format: each sample an object with joints), where the question is
+    where and how to act: there the GT actionability map shows beside MAAL's."""
+    if models:
+        return StartingPanes(tuple(models))
+    if dataset.format == "partnet":   # (affviz.formats.partnet.NAME; not imported for the other formats)
+        return StartingPanes((), DEFAULT_ACTIONABILITY)
+    return StartingPanes(DEFAULT_MODELS)
 
 
 class ModelSlot:
@@ -182,14 +205,18 @@ class PageModels:
 
 class App:
     def __init__(self, dataset: Dataset, models: list[str], *, read_only: bool = False,
-                 page_models: PageModels | None = None, text_encoder: Path | None = None):
+                 page_models: PageModels | None = None, text_encoder: Path | None = None,
+                 actionability: tuple[str, ...] = ()):
         self.dataset = dataset
+        self.actionability = tuple(actionability)   # the Actions panes each tab opens with (starting_panes)
         self.text_encoder = text_encoder
         self.read_only = read_only
         self.page_models = page_models or PageModels()
         self.server: viser.ViserServer | None = None   # set by start_server (for who-is-connected look-ups)
         self.token: str | None = None
         self.up = dataset.up   # the format says (the native manifest's "up"; the official datasets are y-up)
+        self.front = str(getattr(dataset, "front", ""))   # which way the objects face (partnet: +x); "": usual
+        self.view_turn = float(getattr(dataset, "view_turn", 0.0))   # the default view's turn about up (partnet)
         self.models: dict[str, ModelSlot] = {}   # loaded (or failed to load), by their unique label
         self._loading: list[ModelSlot] = []      # the command line's models still loading (the page opens meanwhile)
         self._models_lock = threading.Lock()
@@ -468,7 +495,8 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
         raise AffvizError("the bundled demo dataset is missing", file=DEMO_DATASET,
                           fix="run `affviz build-demo` or give a dataset folder: affviz serve PATH")
     ds = open_dataset(path or DEMO_DATASET)
-    app = App(ds, list(models) if models else list(DEFAULT_MODELS), read_only=read_only,
+    panes = starting_panes(ds, models)
+    app = App(ds, list(panes.models), read_only=read_only, actionability=panes.actionability,
               page_models=PageModels(allow_add_model, code=allow_model_code), text_encoder=text_encoder)
     server, _ = start_server(app, host=host, port=port, token=token)
     port = server.get_port()

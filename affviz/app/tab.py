@@ -20,7 +20,8 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 import viser
 
-from affviz.app.ask_panel import AskPanel
+from affviz.app.actions_panel import ActionsPanel
+from affviz.app.ask_panel import NO_METRICS, AskPanel
 from affviz.app.executor import TabExecutor
 from affviz.app.export import ExportPanel
 from affviz.app.metrics_panel import MetricsPanel
@@ -51,7 +52,8 @@ class Tab:
         self.app = app
         self.ds = app.dataset
         self.client = client
-        self.panes = Panes(client, up=app.up)
+        self.panes = Panes(client, up=app.up, front=getattr(app, "front", ""),
+                           view_turn=getattr(app, "view_turn", 0.0))
         self.style = Style()
         self.sample: Sample | None = None
         self.ids: list[str] = []
@@ -175,6 +177,8 @@ class Tab:
         self.client.scene.on_click()(self._on_scene_click)  # type: ignore[arg-type]
         self._readout_at: int | None = None
         self.parts = PartsPanel(self)   # the Parts folder of articulated samples (its door: the PartsHost block)
+        # the Actions folder of articulated samples (its door: ActionsHost), its panes as the server chose
+        self.actions = ActionsPanel(self, panes_on=self.app.actionability)
 
         with gui.add_folder("Metrics"):
             self.metrics_md = gui.add_markdown("")
@@ -377,6 +381,7 @@ class Tab:
         self.redraw()
         self.panes.frame_camera()
         self.parts.sample_shown()
+        self.actions.sample_shown()
         self.ask.ground()
         self.editor.sample_shown()
 
@@ -411,6 +416,7 @@ class Tab:
                       caption="" if gt is not None else "(not labelled)")]
         views[0] = self.editor.decorate_gt(views[0])  # "· N unsaved changes", the selection
         views += self.ask.model_views(gt, s.num_points)
+        views += self.actions.views(gt, s.num_points)   # an actionability pane per ticked model
         diff = self.ask.diff_view(gt) if self.diff.value and gt is not None else None
         if diff is not None:
             views.append(diff)
@@ -422,7 +428,7 @@ class Tab:
             self.legend.content = "  \n".join(f"<span style='color:rgb{c}'>■</span> {md_escape(a)}"
                                               for a, c in zip(names, rgb))
         self.legend.visible = bool(self.argmax.value and s.labels)
-        parts = self.parts.view() if getattr(self, "parts", None) is not None else None
+        parts = self.parts.view()
         if parts is not None:
             views.append(parts)
         return views
@@ -444,7 +450,12 @@ class Tab:
         self.panes.show(self.views(), self.style)
         if self._readout_at is not None:
             self._show_readout(self._readout_at)
-        self.metrics_md.content = self.ask.metrics_md(self.gt())
+        gt = self.gt()
+        actions = self.actions.metrics_md(gt)
+        asked = self.ask.metrics_md(gt)
+        if asked == NO_METRICS and actions.count("\n") >= 2:   # the actionability table has rows: no placeholder
+            asked = ""
+        self.metrics_md.content = "\n\n".join(md for md in (asked, actions) if md)
 
     # --- reading a point's values --------------------------------------------------------------------------
     async def _on_scene_click(self, event) -> None:
@@ -463,6 +474,7 @@ class Tab:
             self.readout.content = "No point under the click (click a point of any pane)."
         else:
             self._show_readout(hit[1])
+        self.actions.point_picked(self._readout_at)   # its top-k gripper poses (articulated samples)
 
     def _show_readout(self, i: int) -> None:
         """The values of point ``i`` in every pane: GT, each model, their difference."""
@@ -472,7 +484,7 @@ class Tab:
         gt = self.gt()
         rows = [f"**Point {i}** of {md_code(self.sample.id)}", "| pane | value |", "|---|---|",
                 f"| GT · {md_escape(self.aff.value)} | {'–' if gt is None else f'{float(gt[i]):.3f}'} |",
-                *self.ask.point_rows(i, gt)]
+                *self.ask.point_rows(i, gt), *self.actions.point_rows(i, gt)]
         self.readout.content = "\n".join(rows)
 
     def close(self) -> None:
@@ -558,6 +570,13 @@ class Tab:
         return {t.editor.draft_key for t in list(self.app.tabs.values())
                 if t is not self and getattr(t, "editor", None) is not None and hasattr(t.editor, "draft_key")}
 
+    def hold_rest_pose(self, editing: bool) -> None:
+        """Editing started or stopped: the Parts folder holds the object at rest (the labels' pose) meanwhile, and
+        no proposal is left to try (the clicks are the editor's until it stops)."""
+        self.parts.hold_rest(editing)
+        if editing:
+            self.actions.clear_proposals()
+
     def ground_now(self) -> None:
         """Enter with no polygon open: ask, as the Ground button does."""
         self.guarded(lambda: self.ask.ground(explicit=True))()
@@ -579,6 +598,31 @@ class Tab:
     def to_shown(self, points: np.ndarray) -> np.ndarray:
         """Object coordinates (as stored) → the panes' drawing frame."""
         return self.panes.shown(points)
+
+    def object_posed(self) -> None:
+        """The Parts sliders posed the object: the actionability maps follow."""
+        self.actions.pose_changed()
+
+    # --- ActionsHost: the Actions folder's door (affviz.app.actions_panel); client, executor, sample, affordance,
+    # move_object, to_shown, guarded, notify and redraw are above.
+    @property
+    def colormap(self) -> str:
+        """View → Colour map."""
+        return str(self.cmap.value)
+
+    @property
+    def articulation(self):
+        """The shown sample's kinematics (the Parts folder's Articulation), None without joints."""
+        return self.parts.art
+
+    def joint_values(self) -> dict[str, float]:
+        return self.parts.joint_values()
+
+    def set_joint_values(self, values: dict[str, float]) -> None:
+        self.parts.set_values(values)
+
+    def pane_node(self, key: str) -> str:
+        return self.panes.object_node(key)
 
     # --- AskHost, MetricsHost, ExportHost: the other parts' doors (ask_panel, metrics_panel, export) ----------
     # client, app, executor, sample, affordance, dataset, guarded, notify, redraw, views, colors_of and show_group

@@ -135,7 +135,7 @@ def write_actionability(dataset: ArticulatedDataset, object_id: str, primitive: 
     used = sum(1 for r in dataset.records(object_id, primitive) if r.get("valid"))
     path = dataset.actionability_file(object_id, primitive)
     buf = io.BytesIO()
-    np.savez(buf, points=points, links=links.astype(str), values=values,
+    np.savez_compressed(buf, points=points, links=links.astype(str), values=values,
              joint_names=np.array(list(state), dtype=str), qpos=np.array(list(state.values()), dtype=np.float64),
              radius=np.float64(radius), trials=np.int64(used))
     path.parent.mkdir(parents=True, exist_ok=True)

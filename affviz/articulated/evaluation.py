@@ -8,8 +8,10 @@ Two metrics per primitive, for the objects of the train and of the test categori
   critic: logit >= 0) counts as a predicted success, and the F1 of the successes (the positive class: precision and
   recall of "succeeds") is reported. Test categories: every valid recorded trial of their objects. Train categories:
   only the trials held out of training (``affviz.articulated.training.held_out``: trial k with k % 5 == 4), since
-  the demo has no unseen shapes of its training categories. A constant 0.5 (``random-actions``) predicts success
-  everywhere: its F-score is 2p / (1 + p) for a success rate p, the floor.
+  the demo has no unseen shapes of its training categories. ``random-actions``' likelihood is a seeded coin
+  (F-score 2p·0.5 / (p + 0.5) in expectation for a success rate p); the all-positive classifier (every trial
+  predicted successful, what a constant 0.5 is) scores 2p / (1 + p), printed under each block as a second
+  reference (``all_positive_f`` in the JSON): a model can beat the coin and not it where p is high.
 - **Sample-success (%)**: for each object of the split and each repeat r, a joint state is drawn by the recording
   recipe (``affviz.articulated.record.sample_trial``, seeded ``SEED_BASE + seed``, trial r: closed half the time),
   the object's surface points at that state (seed r), the model's actionability map φ over them, ``points`` points
@@ -62,6 +64,7 @@ class Row:
     recall: float | None = None
     trials: int = 0                       # recorded trials scored for the F-score
     positives: int = 0
+    all_positive_f: float | None = None   # percent: the F-score of predicting success on every trial, 2p / (1 + p)
     sample_success: float | None = None   # percent
     executed: int = 0
     succeeded: int = 0
@@ -219,6 +222,7 @@ def evaluate_actionability(ds: ArticulatedDataset, specs: Sequence[str], primiti
                     y = np.array([bool(s[4]) for s in data[split]])
                     row.f_score, row.precision, row.recall = f_score(likelihoods(model, data[split]), y)
                     row.trials, row.positives = len(y), int(y.sum())
+                    row.all_positive_f = f_score(np.ones(len(y)), y)[0]
                 bar = None
                 if progress and points and repeats:
                     from tqdm import tqdm
@@ -254,16 +258,28 @@ def format_tables(report: Report) -> str:
     pr = report.protocol
     lines = [f"{'Dataset':<28} {'Method':<20} {'F-score (%)':>11} {'Sample-Succ (%)':>15}   trials (+)  executed"]
     last = None
+    reference: Row | None = None
+
+    def close_block() -> None:
+        if reference is not None and reference.all_positive_f is not None:
+            lines.append(f"{'':<28} {'(all positive)':<20} {_pct(reference.all_positive_f):>11} {'':>15}   "
+                         f"{reference.trials:>6} ({reference.positives})")
+
     for r in report.rows:
         label = f"{r.primitive.capitalize()} ({r.split} cat.)"
         if last is not None and last != label:
+            close_block()
             lines.append("")
         lines.append(f"{label if label != last else '':<28} {r.model:<20} {_pct(r.f_score):>11} "
                      f"{_pct(r.sample_success):>15}   {r.trials:>6} ({r.positives})  {r.executed:>8}")
+        if label != last:
+            reference = r
         last = label
+    close_block()
     lines.append("")
     lines.append(f"F-score: success likelihood >= {THRESHOLD} counts as a predicted success; F1 of the successes over "
-                 f"valid recorded trials ({pr.get('train_trials')}; {pr.get('test_trials')}).")
+                 f"valid recorded trials ({pr.get('train_trials')}; {pr.get('test_trials')}). (all positive): "
+                 "every trial predicted successful, F = 2p / (1 + p); random-actions' likelihood is a seeded coin.")
     note = (f"Sample-success: {pr.get('points_per_object')} points by actionability x {pr.get('repeats')} repeats "
             f"per object, one proposal each, executed in SAPIEN (move {pr.get('move_steps')} / settle "
             f"{pr.get('settle_steps')} steps; joint states seeded {pr.get('state_seed')}).")

@@ -60,7 +60,7 @@ with warnings.catch_warnings():   # physics only: SAPIEN's renderer, and so Vulk
     warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
     import sapien  # type: ignore[import-untyped]  # sapien 3.0.3 ships no py.typed
 
-__all__ = ["ABS_MOTION", "DIRECTION_COS", "PRIMITIVES", "REL_MOTION", "ArticulationSim", "Interaction",
+__all__ = ["ABS_MOTION", "DIRECTION_COS", "PRIMITIVES", "REL_MOTION", "ArticulationSim", "Interaction", "Trace",
            "where2act_success"]
 
 PRIMITIVES = ("pushing", "pushing-up", "pushing-left", "pulling", "pulling-up", "pulling-left")
@@ -117,6 +117,19 @@ class Interaction:
                   "touch_after"}
         kwargs: dict[str, Any] = {f.name: tuple(d[f.name]) if f.name in tuples else d[f.name] for f in fields(cls)}
         return cls(**kwargs)
+
+
+@dataclass
+class Trace:
+    """The motion of one interaction (:meth:`ArticulationSim.interact_traced`), every ``every`` physics steps: the
+    step numbers (0 = the start state; the last is the end state), every movable joint's value (``joint_names``
+    order, rad or m) and the gripper's fingertips (the middle between its finger tips, object frame, metres)."""
+
+    every: int
+    joint_names: tuple[str, ...]
+    steps: list[int]
+    qpos: list[tuple[float, ...]]
+    tips: list[tuple[float, float, float]]
 
 
 def where2act_success(primitive: str, *, valid: bool, part_motion: float, joint_range: float | None,
@@ -187,6 +200,22 @@ class ArticulationSim:
         (``up`` is made perpendicular to ``direction``). ``qpos``: joint name → value to start from (others at their
         lower limit: closed). ``target_link``: the part acted on; by default the link whose surface is nearest the
         point."""
+        return self._interact(point, direction, up, primitive, qpos=qpos, target_link=target_link, trace=None)
+
+    def interact_traced(self, point: ArrayLike, direction: ArrayLike, up: ArrayLike, primitive: str, *,
+                        qpos: Mapping[str, float] | None = None, target_link: str | None = None,
+                        every: int = 20) -> tuple[Interaction, Trace]:
+        """:meth:`interact`, and the motion as it went (to animate it): the joint state and the gripper's fingertips
+        every ``every`` physics steps, from the start state to the end state. Reading the state does not change the
+        physics: the ``Interaction`` is the one ``interact`` returns for the same arguments."""
+        if every < 1:
+            raise AffvizError(f"every={every}: record at least every step (every >= 1)", entry=self.obj.id)
+        trace = Trace(every=int(every), joint_names=self.joint_names, steps=[], qpos=[], tips=[])
+        return self._interact(point, direction, up, primitive, qpos=qpos, target_link=target_link,
+                              trace=trace), trace
+
+    def _interact(self, point: ArrayLike, direction: ArrayLike, up: ArrayLike, primitive: str, *,
+                  qpos: Mapping[str, float] | None, target_link: str | None, trace: Trace | None) -> Interaction:
         _check_primitive(primitive)
         p = np.asarray(point, float).reshape(3)
         d, u = _frame(direction, up, self.obj.id)
@@ -203,7 +232,7 @@ class ArticulationSim:
         local = np.linalg.inv(link_pose) @ np.append(p, 1.0)
 
         steps, valid = self._run(p, d, u, primitive, strict=primitive.startswith("pushing"),
-                                 target=self._rigid_group(link))
+                                 target=self._rigid_group(link), trace=trace)
 
         end = np.asarray(self.articulation.get_qpos(), float)
         touch_after = (self._links[link].entity_pose.to_transformation_matrix() @ local)[:3]
@@ -333,7 +362,7 @@ class ArticulationSim:
         return g
 
     def _run(self, p: np.ndarray, d: np.ndarray, u: np.ndarray, primitive: str, *, strict: bool,
-             target: frozenset[str]) -> tuple[int, bool]:
+             target: frozenset[str], trace: Trace | None = None) -> tuple[int, bool]:
         frame = np.eye(4)
         frame[:3, :3] = np.stack([np.cross(u, d), u, d], axis=1)
         frame[:3, 3] = p
@@ -360,6 +389,15 @@ class ArticulationSim:
         gripper_links = {lk.name for lk in g.get_links()}
         contact = _ContactCheck(strict=strict, target=target, gripper=gripper_links)
         steps = 0
+        palm = next(lk for lk in g.get_links() if lk.name == "gripper_palm")
+
+        def record() -> None:   # (only reads the state: the physics is the same with or without a trace)
+            if trace is not None and (not trace.steps or trace.steps[-1] != steps):
+                trace.steps.append(steps)
+                trace.qpos.append(tuple(float(v) for v in self.articulation.get_qpos()))
+                trace.tips.append(_t3(np.asarray(palm.get_entity_pose().p, float) + (PALM + FINGER) * d))
+
+        record()
 
         def run(n: int, start: np.ndarray | None = None, end: np.ndarray | None = None) -> None:
             nonlocal steps
@@ -376,6 +414,8 @@ class ArticulationSim:
                 steps += 1
                 if contact.active:
                     contact.check(self.scene.get_contacts())
+                if trace is not None and steps % trace.every == 0:
+                    record()
 
         here = np.array([0.0, 0.0, -START_DIST])
         final = np.array([0.0, 0.0, -(FINAL_DIST_SIDEWAYS if primitive in ("pushing-up", "pushing-left")
@@ -390,6 +430,7 @@ class ArticulationSim:
             run(self.move_steps + self.settle_steps, final, final + side)
         elif primitive == "pulling":
             run(self.move_steps + self.settle_steps, final, here)
+        record()   # the end state is the last frame
         return steps, contact.valid
 
 

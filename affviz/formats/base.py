@@ -25,12 +25,21 @@ def up_axis(value: object, default: str = "+z") -> str:
     return up if up in ("+x", "-x", "+y", "-y", "+z", "-z") else default
 
 
+def front_axis(value: object, up: str) -> str:
+    """The way a dataset's objects face, written like an up axis ("x", "-Y") → "+x" / "-y"; "" (the viewer's
+    usual front for ``up``) when unreadable or along the up axis (a front must be level)."""
+    front = up_axis(value, "")
+    return front if front and front[1] != up[1:2] else ""
+
+
 class Backend:
     """Reads one dataset folder in one format. Subclasses fill the attributes and implement the methods."""
 
     format: str = ""
     root: Path
     up: str = "+z"              # the axis that points up in the stored points: "+x" ... "-z"
+    front: str = ""             # the way the objects face ("+x" ... "-z"); "": the viewer's usual (-y for z-up)
+    view_turn: float = 0.0      # degrees the default view turns about up from the front towards the side
     affordances: list[str]      # canonical names, in the format's own order
     classes: list[str]
     splits: list[str]

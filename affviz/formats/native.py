@@ -33,7 +33,7 @@ from affviz.core.affordances import CANONICAL, canonical
 from affviz.core.arrays import MAX_ARRAY_BYTES, label_problem, read_npy, read_npz_member
 from affviz.core.errors import FormatError, LabelError, Problem, ReadOnlyError
 from affviz.core.sample import InteractionImage, Mesh, Sample, Task
-from affviz.formats.base import Backend, Changes, finite_points, replace_creating_folder, up_axis
+from affviz.formats.base import Backend, Changes, finite_points, front_axis, replace_creating_folder, up_axis
 from affviz.formats.piad import LazyBoxImage
 from affviz.store import Store
 
@@ -231,6 +231,8 @@ class NativeBackend(Backend):
         first = next(iter(self._entries.values()), None)
         self.up = up_axis((meta.get("up") if isinstance(meta, dict) else None)
                           or (first.meta.get("up") if first is not None else None))
+        self.front = front_axis((meta.get("front") if isinstance(meta, dict) else None)
+                                or (first.meta.get("front") if first is not None else None), self.up)
         if check_points:
             self._check_all_points()
         for e in self._entries.values():  # one read of each labels file: names, and checks where N is known

@@ -12,6 +12,8 @@ Layout (docs/formats.md §7)::
   joint state 0 (as modelled: drawers shut), ``ArticulatedDataset.surface(object_id, n=num_points, seed=seed)``.
 - The **channels** are the primitives (pushing, pushing-up, pushing-left, pulling, pulling-up, pulling-left, and any
   other name an ``actionability/*.npz`` has): the ``values`` array of ``<primitive>.npz`` is the channel.
+- The objects face **+x** (``front``; z up): the viewer's Front preset looks from +x, its default view from +x
+  turned 30 degrees about z towards +y, a little above.
 - ``Sample.mesh`` is the posed link meshes; ``Sample.meta`` holds the part structure (``Sample`` has no field for
   per-point part labels): ``point_links`` / ``point_parts`` (N,) str — each point's link and its part name from
   semantics.txt — plus ``parts`` (link → part name), ``joints`` (movable joints with their limits) and ``joint_state``.
@@ -94,13 +96,15 @@ def _write_npz(src: Path, key: str, arr: np.ndarray) -> Callable[[BinaryIO], Non
 
 def _new_npz(arrays: dict[str, Any]) -> Callable[[BinaryIO], None]:  # Any: savez's stub types **kwds as bool
     def write(f: BinaryIO) -> None:
-        np.savez(f, **arrays)
+        np.savez_compressed(f, **arrays)
     return write
 
 
 class PartnetBackend(Backend):
     format = NAME
     up = "+z"   # PartNet-Mobility's mobility.urdf poses objects z-up (SAPIEN's frame)
+    front = "+x"   # the objects face +x (scripts/make_articulated_demo.py turns them so): doors and drawers seen
+    view_turn = 30.0   # the default view also shows a side, so a drawer sliding out is seen
 
     def __init__(self, root: Path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0):
         self.root = root

@@ -324,9 +324,17 @@ class KNNScorer:
 
     The paper's k is 500; with fewer samples ``k = min(500, max(1, n // 10))`` (k = n would give every error the
     same score). One-dimensional, so the k nearest are a window of the sorted errors, found by binary search:
-    ties in distance go to the smaller error (deterministic)."""
+    ties in distance go to the smaller error (deterministic).
 
-    def __init__(self, errors: ArrayLike, labels: ArrayLike, k: int | None = None):
+    ``balanced``: a class-balanced vote instead — each neighbour weighted by the inverse of its class's count in the
+    fitted set, score = (s / P) / (s / P + f / N) for s successes and f failures among the k neighbours and P, N
+    successes and failures in all. It is 0.5 exactly where successes are as frequent among the neighbours as in
+    the whole set, above where they are over-represented: what a 0.5 threshold (Where2Act's F-score) assumes of
+    a likelihood, whatever the success rate. The plain vote estimates P(success | error), which with 10-30 %
+    successes stays below 0.5 almost everywhere (F-score 0). The paper does not say how its votes are thresholded.
+    With one class only, the plain vote."""
+
+    def __init__(self, errors: ArrayLike, labels: ArrayLike, k: int | None = None, *, balanced: bool = False):
         e = np.asarray(errors, dtype=np.float64).reshape(-1)
         y = np.asarray(labels).reshape(-1).astype(bool)
         if len(e) == 0 or len(e) != len(y) or not np.isfinite(e).all():
@@ -340,19 +348,28 @@ class KNNScorer:
         self._pos = np.concatenate([[0], np.cumsum(self.labels)])
         n, kk = len(self.errors), self.k
         self._pair = self.errors[: n - kk] + self.errors[kk:]   # e[s] + e[s + k]: move right while < 2x
+        n_pos = int(self.labels.sum())
+        self.balanced = bool(balanced) and 0 < n_pos < n
+        self._n_pos, self._n_neg = n_pos, n - n_pos
 
     def __call__(self, errors: ArrayLike) -> np.ndarray:
         x = np.asarray(errors, dtype=np.float64).reshape(-1)
         start = np.searchsorted(self._pair, 2 * x, side="left")
-        return ((self._pos[start + self.k] - self._pos[start]) / self.k).astype(np.float32)
+        s = (self._pos[start + self.k] - self._pos[start]).astype(np.float64)
+        if not self.balanced:
+            return (s / self.k).astype(np.float32)
+        ws, wf = s / self._n_pos, (self.k - s) / self._n_neg   # never both 0: the window holds k >= 1 samples
+        return (ws / (ws + wf)).astype(np.float32)
 
     def state(self) -> dict:
         return {"errors": torch.from_numpy(self.errors.copy()), "labels": torch.from_numpy(self.labels.copy()),
-                "k": self.k}
+                "k": self.k, "balanced": self.balanced}
 
     @classmethod
     def from_state(cls, state: dict) -> KNNScorer:
-        return cls(state["errors"].numpy(), state["labels"].numpy(), int(state["k"]))
+        # checkpoints written before the balanced vote hold no "balanced": they meant the plain one
+        return cls(state["errors"].numpy(), state["labels"].numpy(), int(state["k"]),
+                   balanced=bool(state.get("balanced", False)))
 
 
 # ------------------------------------------------------------------------------------- a model over one cloud

@@ -32,6 +32,15 @@ What the paper gives (§4) and how it is built here:
   proposal at a point is ρ_o (§5.1). The paper uses one K for both; φ's two-term error of a proposal against its
   own re-encoding lies below every validation error of a real action, so that K gave every point the same score.
   K_φ is a second KNN, fitted on φ's error at each validation sample's point with the sample's label.
+- **σ's vote is class-balanced** (``knn_balanced``, :class:`~affviz.models.actionability.KNNScorer`): each
+  neighbour weighted by the inverse of its class's count, so σ = 0.5 where successes are as frequent among the
+  neighbours as in the whole set. The paper's plain vote is P(success | error); with the demo's 10 % (pulling) and
+  31 % (pushing) successes it stayed below Where2Act's 0.5 threshold on almost every trial (F-score 0). The paper
+  does not say how it thresholds its votes; a threshold calibrated on validation would need a second held-out
+  set, which 9 / 21 validation successes cannot spare. σ's KNN also holds the training split's failures
+  (``knn_failures``): the network trains on successes only and never sees them. On the held-out train-object
+  trials (bundled networks) this moved σ's AUC 0.59 -> 0.63 (pulling) and 0.52 -> 0.66 (pushing). φ keeps the
+  plain vote on the validation split: it is a sampling map (points drawn ∝ φ), not a thresholded likelihood.
 
 Where the paper is silent (its supplementary, which has the layer widths, is not available), chosen here:
 
@@ -91,7 +100,7 @@ NAME = "maal"
 MAAL_DEFAULTS: dict[str, Any] = {**BACKBONE_DEFAULTS, "dim": 128, "memory": 200, "memory_init": math.sqrt(3),
                                  "shrink": None,
                                  "entropy_weight": 0.0, "candidates": 128, "lr": 1e-3, "weight_decay": 1e-5,
-                                 "batch": 32}
+                                 "batch": 32, "knn_balanced": True, "knn_failures": True}
 _ROWS = 8192   # rows of the heads run at once at inference
 
 
@@ -316,8 +325,10 @@ def _small_rotations(n: int, sigma: float, rng: np.random.Generator) -> np.ndarr
 # ------------------------------------------------------------------------------------------------ training
 def train_maal(samples: list, validation: list, *, epochs: int, seed: int, progress: bool, config: dict,
                batch: int | None) -> dict:
-    """MAAL on the positive ``samples`` (Eq. 4, Adam lr 1e-3 wd 1e-5), then the KNN on the ``validation`` errors
-    (positives and negatives, x_h = 0). See :func:`affviz.models.actionability.train_actionability`."""
+    """MAAL on the positive ``samples`` (Eq. 4, Adam lr 1e-3 wd 1e-5), then the KNNs on the ``validation`` errors
+    (positives and negatives, x_h = 0), σ's with the failures of ``samples`` added and a balanced vote (module
+    docstring; ``knn_failures``, ``knn_balanced``). See :func:`affviz.models.actionability.train_actionability`;
+    ``knn_samples`` in the result: the errors σ's KNN holds."""
     cfg = {**MAAL_DEFAULTS, **config}
     clouds, items = prepare(samples)
     positives = [it for it in items if it.success]
@@ -340,9 +351,17 @@ def train_maal(samples: list, validation: list, *, epochs: int, seed: int, progr
                            context=int(cfg["context_points"]), progress=progress, desc="train maal")
     model = MAAL(net, cfg)
     errors, phi_errors, labels = validation_errors(model, validation)
-    model.knn = KNNScorer(errors, labels)
     model.phi_knn = KNNScorer(phi_errors, labels)
-    return {"model": model, **hist, "train": len(positives), "validation": len(validation)}
+    if cfg.get("knn_failures", False):
+        # The training split's failures: the network never sees them (it trains on successes), so their errors
+        # are drawn as the validation failures' are; σ's vote is balanced, so the extra failures do not bias it.
+        failed = [s for s, it in zip(samples, items) if not it.success]
+        if failed:
+            e_f, _, y_f = validation_errors(model, failed)
+            errors, labels = np.concatenate([errors, e_f]), np.concatenate([labels, y_f])
+    model.knn = KNNScorer(errors, labels, balanced=bool(cfg.get("knn_balanced", False)))
+    return {"model": model, **hist, "train": len(positives), "validation": len(validation),
+            "knn_samples": len(labels)}
 
 
 def validation_errors(model: MAAL, samples: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -16,8 +16,14 @@ critic (an actionability module and an action-proposal module); this baseline as
   map costs points x 64 additions of 128 channels, not points x 64 MLP rows; as MAAL's, it is computed at
   ``map_points`` (1024) seeded points and spread to the rest by inverse-distance 3-NN (0: every point).
 
-**Random actions**: uniform directions and ups (seeded by the seed and the point), every score 0.5: the floor the
-trained models are compared with.
+The critic's loss is balanced BCE (``pos_weight`` = failures / successes), so its sigmoid is 0.5 where a pose's
+evidence for success equals that against, whatever the success rate: what Where2Act's 0.5 threshold assumes.
+
+**Random actions** (random proposals, the floor the trained models are compared with): uniform directions and ups
+(seeded by the seed and the point), a constant map (points drawn uniformly), and a success likelihood that is a
+seeded coin, uniform in [0, 1) per (point, pose) (:func:`coin`, a hash: deterministic). A constant 0.5 would be
+the all-positive classifier at the 0.5 threshold (F-score 2p / (1 + p)), not a random one; ``affviz eval`` prints
+that all-positive F-score beside the table as a second reference.
 """
 from __future__ import annotations
 
@@ -52,7 +58,7 @@ from affviz.models.actionability import (
 )
 
 __all__ = ["CRITIC_DEFAULTS", "CriticNet", "Where2ActCritic", "RandomActions", "train_critic", "create",
-           "create_random"]
+           "create_random", "coin"]
 
 NAME = "where2act-critic"
 RANDOM_NAME = "random-actions"
@@ -142,8 +148,30 @@ class Where2ActCritic(OnePointCloudModel):
         return d[order], u[order], s[order].astype(np.float32)
 
 
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser on uint64 (a bijection that scrambles every bit)."""
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def coin(rows: np.ndarray, seed: int) -> np.ndarray:
+    """A uniform [0, 1) number per row of float32 values (M, C), a deterministic hash of the row's bits and the
+    seed: the same (point, pose) always gets the same coin, without a random generator's state."""
+    bits = np.ascontiguousarray(rows, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        h = np.full(len(bits), np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x9E3779B97F4A7C15))
+        for c in range(bits.shape[1]):
+            h = _mix64(h ^ (bits[:, c] + np.uint64(0x9E3779B97F4A7C15) * np.uint64(c + 1)))
+    return ((h >> np.uint64(11)).astype(np.float64) / float(1 << 53)).astype(np.float32)
+
+
 class RandomActions:
-    """Uniform gripper frames, constant scores 0.5."""
+    """Random proposals: uniform gripper frames at points drawn uniformly (a constant map), and a success
+    likelihood that is a coin, uniform in [0, 1) per (point, pose) and seed (:func:`coin` of the point and the
+    orthonormal frame). Not a constant 0.5: at Where2Act's 0.5 threshold that predicts success everywhere, the
+    all-positive classifier (F-score 2p / (1 + p) for a success rate p), not a random one; the coin's F-score is
+    2p·0.5 / (p + 0.5) in expectation."""
 
     kind = RANDOM_NAME
 
@@ -159,17 +187,30 @@ class RandomActions:
         if int(k) < 1:
             raise AffvizError(f"k must be at least 1, got {k}")
         d, u = random_frames(int(k), np.random.default_rng([seed, 5, i]))
-        return d, u, np.full(int(k), 0.5, np.float32)
+        return d, u, self.success_batch(points, [i], d, u, seed=seed)
 
     def success(self, points: np.ndarray, at: int | ArrayLike, direction: ArrayLike, up: ArrayLike, *,
                 seed: int = 0) -> float:
-        _point_index(np.asarray(points)[:, :3], at)
+        i = _point_index(np.asarray(points)[:, :3], at)
         frame(direction, up)
-        return 0.5
+        return float(self.success_batch(points, [i], np.reshape(direction, (1, 3)), np.reshape(up, (1, 3)),
+                                        seed=seed)[0])
 
     def success_batch(self, points: np.ndarray, at: ArrayLike, directions: ArrayLike, ups: ArrayLike, *,
                       seed: int = 0) -> np.ndarray:
-        return np.full(len(frames_batch(directions, ups)), 0.5, np.float32)
+        fr = frames_batch(directions, ups)
+        pts = np.asarray(points)[:, :3]
+        idx = np.atleast_1d(np.asarray(at))
+        if idx.ndim == 1 and np.issubdtype(idx.dtype, np.integer):
+            p = pts[idx.astype(np.int64)]
+        else:
+            p = np.asarray(at, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 1 and len(fr) > 1:
+            p = np.repeat(p, len(fr), 0)
+        if len(p) != len(fr):
+            raise AffvizError(f"{len(p)} points and {len(fr)} poses: give one point or one per pose")
+        # the frame, not the raw vectors: an unnormalised up names the same pose and gets the same coin
+        return coin(np.concatenate([p.astype(np.float32), fr[:, :, 0], fr[:, :, 1]], 1), seed)
 
 
 def train_critic(samples: list, validation: list, *, epochs: int, seed: int, progress: bool, config: dict,
@@ -219,7 +260,7 @@ def create(checkpoint: str | Path | None = None, **config) -> Where2ActCritic:
 
 @register_actionability_model(RANDOM_NAME)
 def create_random(checkpoint: str | Path | None = None, **_options) -> RandomActions:
-    """Random actions: uniform gripper frames, constant success 0.5 (the comparison's floor)."""
+    """Random actions: uniform gripper frames, a seeded coin as success likelihood (the comparison's floor)."""
     if checkpoint is not None:
         raise AffvizError("random-actions has no weights", file=checkpoint)
     return RandomActions()
