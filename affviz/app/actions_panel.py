@@ -28,13 +28,12 @@ from affviz.core import colormaps as cm
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import format_metric, sample_metrics
 from affviz.core.sample import Sample
+from affviz.formats.partnet import PRIMITIVES   # (sim's, without loading SAPIEN)
 
 if TYPE_CHECKING:
     from affviz.app.executor import TabExecutor
     from affviz.app.posing import Articulation
 
-# affviz.articulated.sim.PRIMITIVES (not imported here: that module loads SAPIEN), in its order.
-PRIMITIVES = ("pushing", "pushing-up", "pushing-left", "pulling", "pulling-up", "pulling-left")
 MODELS = {"maal": "MAAL", "where2act-critic": "Where2Act critic", "random-actions": "random actions"}
 K_DEFAULT, K_MAX = 8, 20
 FPS = 20.0

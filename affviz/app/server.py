@@ -215,8 +215,8 @@ class App:
         self.server: viser.ViserServer | None = None   # set by start_server (for who-is-connected look-ups)
         self.token: str | None = None
         self.up = dataset.up   # the format says (the native manifest's "up"; the official datasets are y-up)
-        self.front = str(getattr(dataset, "front", ""))   # which way the objects face (partnet: +x); "": usual
-        self.view_turn = float(getattr(dataset, "view_turn", 0.0))   # the default view's turn about up (partnet)
+        self.front = dataset.front   # which way the objects face (partnet: +x); "": usual
+        self.view_turn = dataset.view_turn   # the default view's turn about up (partnet)
         self.models: dict[str, ModelSlot] = {}   # loaded (or failed to load), by their unique label
         self._loading: list[ModelSlot] = []      # the command line's models still loading (the page opens meanwhile)
         self._models_lock = threading.Lock()

@@ -52,8 +52,7 @@ class Tab:
         self.app = app
         self.ds = app.dataset
         self.client = client
-        self.panes = Panes(client, up=app.up, front=getattr(app, "front", ""),
-                           view_turn=getattr(app, "view_turn", 0.0))
+        self.panes = Panes(client, up=app.up, front=app.front, view_turn=app.view_turn)
         self.style = Style()
         self.sample: Sample | None = None
         self.ids: list[str] = []

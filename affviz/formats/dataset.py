@@ -98,9 +98,9 @@ class Dataset(Sequence):
     # --- reading -------------------------------------------------------------------------------------------
     format = property(lambda self: self._backend.format)
     up = property(lambda self: self._backend.up, doc="the axis that points up in the points: '+x' ... '-z'")
-    front = property(lambda self: getattr(self._backend, "front", ""),
+    front = property(lambda self: self._backend.front,
                      doc="the way the objects face: '+x' ... '-z'; '': the viewer's usual front for up")
-    view_turn = property(lambda self: float(getattr(self._backend, "view_turn", 0.0)),
+    view_turn = property(lambda self: float(self._backend.view_turn),
                          doc="degrees the viewer's default view turns about up from the front towards the side")
     root = property(lambda self: self._backend.root)
     affordances = property(lambda self: list(self._backend.affordances))
