@@ -182,7 +182,8 @@ def test_table_rows_and_histogram_ranges_become_the_sample_list(server, open_pag
     compute_metrics(page)
     chosen = pick_option(page, "Show the samples of", r"^class kettle ·")
     assert chosen.startswith(f"class kettle · {len(kettle)} · AUC ")
-    wait_facts(page, rf"Sample 1 of {len(kettle)}\b")
+    # "from the metrics": the group's first entry, not the list before it (which may also be "1 of 4": CI failure)
+    wait_facts(page, rf"Sample 1 of {len(kettle)} · from the metrics")
     seen = {(shown_id(page), page.field("Affordance").input_value())}
     for _ in range(len(kettle) - 1):
         seen.add((next_sample(page), page.field("Affordance").input_value()))
@@ -197,7 +198,7 @@ def test_table_rows_and_histogram_ranges_become_the_sample_list(server, open_pag
         n = sum(1 for p in pairs if lo <= auc[p] < hi)
         page.button(f"{lo:.1f}–{hi:.1f}: {n}").wait_for()
     page.click(f"0.4–0.6: {len(low)}")
-    wait_facts(page, rf"Sample 1 of {len(low)}\b")
+    wait_facts(page, rf"Sample 1 of {len(low)} · from the metrics")
     seen = {(shown_id(page), page.field("Affordance").input_value())}
     for _ in range(len(low) - 1):
         seen.add((next_sample(page), page.field("Affordance").input_value()))
