@@ -231,6 +231,8 @@ def _set_up_a_view(page) -> tuple[str, int]:
     page.choose("Split", "test")
     page.options("Affordance")
     page.choose("Affordance", "grasp")
+    # the address follows the facts: once it says grasp and test, "Sample 1 of" is that list's (not the first page's)
+    wait_url(page, aff="grasp", split="test")
     wait_facts(page, r"Sample 1 of \d+")
     next_sample(page)
     sid = next_sample(page)
