@@ -26,7 +26,7 @@ from affviz.app.panes import View
 from affviz.app.text import md_escape
 from affviz.core import colormaps as cm
 from affviz.core.errors import AffvizError
-from affviz.core.metrics import format_metric, sample_metrics
+from affviz.core.metrics import metrics_caption, sample_metrics
 from affviz.core.sample import Sample
 from affviz.formats.partnet import PRIMITIVES   # (sim's, without loading SAPIEN)
 
@@ -266,9 +266,7 @@ class ActionsPanel:
             caption = self.reasons.get(name, "")
             if self._scored(gt):
                 assert gt is not None  # _scored
-                m = sample_metrics(values, gt)
-                f = {k: format_metric(k, m[k], short=True) for k in ("auc", "aiou", "sim", "mae")}
-                caption = f"AUC {f['auc']} · aIoU {f['aiou']}\nSIM {f['sim']} · MAE {f['mae']}\n{caption}"
+                caption = f"{metrics_caption(sample_metrics(values, gt))}\n{caption}"
             else:
                 caption = f"not scored: the ground truth shows {self.host.affordance}\n{caption}"
             out.append(View(f"act_{name}", title, values, caption=caption))

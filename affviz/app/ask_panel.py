@@ -29,7 +29,7 @@ from affviz.app.panes import View, pane_key
 from affviz.app.text import md_code, md_escape
 from affviz.core.errors import AffvizError
 from affviz.core.images import read_image
-from affviz.core.metrics import format_metric, sample_metrics
+from affviz.core.metrics import metrics_caption, sample_metrics
 from affviz.core.sample import InteractionImage
 from affviz.models.base import MissingInput, build_query
 
@@ -65,14 +65,6 @@ class Answer:
     latency_ms: float
     query: str
     affordance: str | None = None   # what the query was about (an interaction image may show another affordance)
-
-
-def _fmt_metrics(m: dict | None) -> str:
-    if not m:
-        return ""
-    f = lambda k: format_metric(k, m[k], short=True)  # noqa: E731
-    # Two short lines: a pane label must stay narrower than the pane pitch.
-    return f"AUC {f('auc')} · aIoU {f('aiou')}\nSIM {f('sim')} · MAE {f('mae')}"
 
 
 # The action primitives' gerunds (Where2Act's names: "pulling", "pushing-left"), said as a verb in a question.
@@ -447,7 +439,7 @@ class AskPanel:
                 caption = _wrap(f"⚠ not scored: {other}") + f"\n{a.latency_ms:.0f} ms"
             else:
                 m = sample_metrics(a.values, gt) if gt is not None else None
-                caption = f"{_fmt_metrics(m)}\n{a.latency_ms:.0f} ms"
+                caption = f"{metrics_caption(m)}\n{a.latency_ms:.0f} ms"
             views.append(View(pane_key(name), name, a.values, caption=caption, query=a.query,
                               image=self._thumbnail(name, a)))
         for name in self.loading_models():

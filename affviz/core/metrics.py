@@ -176,3 +176,11 @@ def affordancenet_metrics(pred: np.ndarray, gt: np.ndarray, affordances: Sequenc
     return {"per_affordance": table, "mAP": float(np.mean(per["ap"])), "mAUC": float(np.mean(per["auc"])),
             "maIoU": float(np.mean(per["aiou"])), "MSE": float(mse.sum())}
 
+
+def metrics_caption(m: dict | None) -> str:
+    """A pane's metrics in its caption (every model pane's, grounding or actionability)."""
+    if not m:
+        return ""
+    f = lambda k: format_metric(k, m[k], short=True)  # noqa: E731
+    # Two short lines: a pane label must stay narrower than the pane pitch.
+    return f"AUC {f('auc')} · aIoU {f('aiou')}\nSIM {f('sim')} · MAE {f('mae')}"
