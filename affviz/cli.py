@@ -88,7 +88,39 @@ def _write_json(target: str, payload) -> None:
         print(f"affviz: wrote {target}", file=sys.stderr)
 
 
+def _image_set(path: Path) -> Path:
+    """The 2D set of a dataset folder: the folder itself, or its ``2d/`` member (the demo keeps its images there)."""
+    return path / "2d" if (path / "2d").is_dir() else path
+
+
+def _cmd_eval_2d(args: argparse.Namespace) -> int:
+    from affviz.evaluation2d import evaluate_2d, format_2d_tables, table_records_2d
+    from affviz.evaluation import write_csv
+    from affviz.formats import open_dataset
+
+    ds = open_dataset(_image_set(args.path), format=args.format)
+    if len(ds) and not ds[0].is_image:
+        raise AffvizError("--task 2d evaluates images, and this dataset holds 3D objects", file=args.path,
+                          fix="give a UMD or IIT-AFF folder, or a folder with a 2d/ set (the demo: static/demo)")
+    models = _open_models(args.model, args.text_encoder)
+
+    def predictor(model):
+        return lambda sample, task: model.predict(sample, task.question)
+
+    results = [evaluate_2d(ds, predictor(m), split=args.split, model=m.name, progress=True) for m in models]
+    if args.json != "-":
+        print(format_2d_tables(results))
+    if args.json:
+        _write_json(args.json, [r.as_dict() for r in results])
+    if args.csv:
+        write_csv(args.csv, table_records_2d(results))
+        print(f"affviz: wrote {args.csv}", file=sys.stderr)
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.task == "2d":
+        return _cmd_eval_2d(args)
     from affviz.evaluation import (NOISE_RHOS, evaluate, format_tables, noise_sweep, protocol_seeds, table_records,
                                    write_csv)
     from affviz.formats import open_dataset
@@ -149,6 +181,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from affviz.articulated.training import main as train_actionability_main
 
         return train_actionability_main(rest)
+    if rest[:1] == ["default-2d"]:                               # 2D models train on images
+        from affviz.models.default_2d import main as train_default_2d_main
+
+        return train_default_2d_main(rest[1:])
+    if rest[:1] == ["iagnet-2d"]:
+        from affviz.models.iagnet2d import main as train_iagnet_2d_main
+
+        return train_iagnet_2d_main(rest[1:])
     return train_main(rest)
 
 
@@ -269,8 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--plot", type=Path, default=Path("noise_sweep.png"),
                    help="PNG of the noise sweep (default: noise_sweep.png)")
     e.add_argument("--format", default=None, help=FORMAT_HELP)
-    e.add_argument("--task", choices=("grounding", "actionability"), default="grounding",
-                   help="actionability: MAAL's F-score and sample-success on an articulated dataset (its own "
+    e.add_argument("--task", choices=("grounding", "actionability", "2d"), default="grounding",
+                   help="2d: IAG-Net 2D's mIoU and F^w_beta per affordance and object on images (PATH, or its 2d/ "
+                        "set); actionability: MAAL's F-score and sample-success on an articulated dataset (its own "
                         "options: `affviz eval --task actionability --help`)")
     _add_text_encoder(e)
     e.set_defaults(func=_cmd_eval)
@@ -287,9 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_text_encoder(r)
     r.set_defaults(func=_cmd_predict)
 
-    t = sub.add_parser("train", add_help=False, help="train a default model (default-text or default-image), or "
-                                                     "an actionability model (maal, where2act-critic); `affviz train "
-                                                     "NAME --help` lists its options")
+    t = sub.add_parser("train", add_help=False, help="train a default model (default-text, default-image, "
+                                                     "default-2d), IAG-Net 2D (iagnet-2d) or an actionability model "
+                                                     "(maal, where2act-critic); `affviz train NAME --help` lists its "
+                                                     "options")
     t.add_argument("args", nargs=argparse.REMAINDER)
     t.set_defaults(func=_cmd_train)
 

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
-MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability")
+MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability", "image2d")
 BENCHMARKS: dict[str, Callable[..., list[Result]]] = {}
 
 

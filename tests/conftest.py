@@ -102,6 +102,12 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_serve.py::test_serve_prints_url_serves_page_and_stops_on_ctrl_c",  # 2 s
     "tests/test_trust_store.py::test_temp_files_of_a_live_writer_are_left_alone",  # 3 s
     "tests/test_actions_panel.py::test_try_it_plays_the_pull_and_leaves_the_drawer_out",  # 5 s wall (SAPIEN, 20 fps)
+    # wall seconds, measured 2026-12-18
+    "tests/test_default_2d.py",  # 26 s (its module fixture loads both encoders), 11 s the command's training
+    "tests/test_iagnet2d.py::test_training_lowers_the_loss_and_checkpoint_round_trips",  # 4 s
+    "tests/test_eval_2d_cli.py",  # 3-4 s each (a subprocess imports torch and the model)
+    "tests/test_demo2d.py::test_a_build_is_deterministic_and_does_not_replace_a_foreign_folder",  # 3 s
+    "tests/test_demo2d.py::test_rows_name_known_affordances_with_an_instruction_and_the_split_of_the_3d_object",  # 2 s
 })
 
 

@@ -275,6 +275,9 @@ def test_images_come_from_the_renderer_and_tasks_show_another_instance(source, t
             assert img.format == "JPEG" and img.size == (224, 224)
     for task in ds.tasks():
         assert task.image is not None and task.image.meta["instance"] != task.sample_id
+    # the 2D set is drawn from the rebuilt objects too (build-demo replaces the folder whole: it would be lost)
+    pictures = affviz.open_dataset(out / "2d")
+    assert pictures.format == "umd" and summary["images_2d"] == len(pictures) > 0
     again = tmp_path / "again"
     build_demo(source, again, progress=False, selection=TINY)
     for p in sorted(out.rglob("*.jpg")):
@@ -285,6 +288,7 @@ def test_without_a_renderer_images_are_skipped_and_said_so(source, tmp_path, mon
     monkeypatch.setattr(demo_build, "_renderer", lambda: None)
     summary = build_demo(source, tmp_path / "d", progress=False, selection=TINY)
     assert summary["images"] == 0 and "render" in summary["images_skipped"]
+    assert summary["images_2d"] == 0 and not (tmp_path / "d" / "2d").exists()
 
 
 def test_rebuild_replaces_an_earlier_build_but_not_other_folders(source, tmp_path):

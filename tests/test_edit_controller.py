@@ -170,3 +170,55 @@ def test_read_only_dataset_refuses_to_open_an_unwritable_channel(ds):
     ctl = EditController(ds)
     with pytest.raises(affviz.ReadOnlyError):
         ctl.open(s, missing, normalise(s.points)[0])
+
+
+def test_fill_by_colour_selects_the_clicked_colours_connected_region(tmp_path):
+    """On a two-colour picture (blue, with two green squares apart) a click on a green pixel selects that square
+    only; without Contiguous both squares; Within selection keeps it inside the selection; Set then edits exactly
+    the selected pixels, as one undoable step."""
+    from tests.e2e import umd2d
+
+    umd2d.write_umd(tmp_path / "umd")
+    with affviz.open_dataset(tmp_path / "umd") as ds:
+        s = ds.sample(umd2d.IDS[0])
+        ctl = EditController(ds, key="tab-a", author="ana")
+        ctl.open(s, "cut", normalise(s.points)[0])
+        h, w = umd2d.H, umd2d.W
+        image = np.zeros((h, w, 3), np.uint8)
+        image[:] = umd2d.BLUE
+        image[4:12, 30:40] = umd2d.GREEN            # the square clicked
+        image[20:28, 30:40] = (45, 175, 65)         # another green square, a shade off, not touching it
+        left = np.zeros((h, w), bool)
+        left[4:12, 30:40] = True
+        right = np.zeros((h, w), bool)
+        right[20:28, 30:40] = True
+        seed = 6 * w + 33                            # pixel (row 6, col 33)
+
+        assert ctl.select_color(image, seed, tolerance=20) == left.sum()
+        np.testing.assert_array_equal(ctl.selection, left.ravel())
+        # Tolerance is an RGB distance: the other square is sqrt(5² + 5² + 5²) ≈ 8.7 away.
+        assert ctl.select_color(image, seed, tolerance=20, contiguous=False) == left.sum() + right.sum()
+        np.testing.assert_array_equal(ctl.selection, (left | right).ravel())
+        assert ctl.select_color(image, seed, tolerance=5, contiguous=False) == left.sum()
+
+        # Within selection: only the part of the region inside the current selection.
+        inside = np.zeros((h, w), bool)
+        inside[:, :35] = True
+        ctl.selection = inside.ravel()
+        assert ctl.select_color(image, seed, tolerance=20, within_selection=True) == (left & inside).sum()
+        np.testing.assert_array_equal(ctl.selection, (left & inside).ravel())
+        ctl.deselect()
+        with pytest.raises(affviz.AffvizError, match="nothing is selected"):
+            ctl.select_color(image, seed, tolerance=20, within_selection=True)
+        with pytest.raises(affviz.AffvizError, match="pixels"):
+            ctl.select_color(image[:, :10], seed, tolerance=20)
+
+        # The selection feeds Set / Undo like a box's.
+        before = ctl.values.copy()
+        ctl.select_color(image, seed, tolerance=20)
+        assert ctl.apply_selection("set", 1.0)
+        changed = ctl.values != before
+        assert changed.any() and not changed[~left.ravel()].any()
+        assert (ctl.values[left.ravel()] == 1.0).all()
+        ctl.undo()
+        np.testing.assert_array_equal(ctl.values, before)

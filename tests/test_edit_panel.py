@@ -39,7 +39,7 @@ class FakeTab:
     """EditHost and nothing else (``__slots__``: reading anything the protocol lacks raises AttributeError)."""
 
     __slots__ = ("client", "dataset", "executor", "read_only", "peer", "sample", "affordance", "answers",
-                 "threshold", "point_size", "gt_node", "calls", "errors")
+                 "threshold", "point_size", "gt_node", "photo", "calls", "errors")
 
     def __init__(self, server, ds, sample, affordance):
         self.client = SimpleNamespace(gui=server.gui, scene=server.scene, camera=_Camera(), local_storage=_Storage(),
@@ -48,6 +48,7 @@ class FakeTab:
         self.errors: list[BaseException] = []
         self.executor = TabExecutor("test-tab", self.errors.append)
         self.read_only, self.peer, self.answers = False, "127.0.0.1", {}
+        self.photo = None   # a 3D sample
         self.threshold, self.point_size, self.gt_node = 0.5, 0.02, "/panes/gt/object"
         self.calls: list[tuple] = []
 
@@ -234,4 +235,22 @@ def test_editing_holds_the_object_at_rest_through_its_host(tab):
     panel.run(panel.disable, redraw=False)
     settle(tab, panel)
     assert [c for c in tab.calls if c[0] == "hold_rest_pose"] == [("hold_rest_pose", True), ("hold_rest_pose", False)]
+    panel.close()
+
+
+def test_fill_by_colour_is_hidden_and_refused_for_a_3d_sample(tab):
+    """A point cloud has no photo: the "Fill by colour" folder stays hidden, arming it is refused with a clear
+    error, and the brush radius counts in object sizes (pixels only on an image)."""
+    from affviz.core.errors import AffvizError
+
+    panel = EditPanel(tab)
+    settle(tab, panel)
+    panel.run(panel.enable, redraw=False)
+    settle(tab, panel)
+    tools = panel.tools
+    assert panel.enabled and tools.color_folder.visible is False
+    assert tools.radius.label == "Radius (× object size)" and tools.brush_radius() == float(tools.radius.value)
+    with pytest.raises(AffvizError, match="images only"):
+        tools.arm_color()
+    assert not tools.color_armed
     panel.close()

@@ -13,6 +13,8 @@ import pytest
 import affviz
 from tests.fixtures import affordancenet as fx_an, laso as fx_laso, native as fx_native, piad as fx_piad
 from tests.fixtures import piadv2 as fx_piadv2
+from tests.test_format_iitaff import build_iitaff
+from tests.test_format_umd import make_umd
 from tests.hang import HANG_S
 
 BUILDERS = {
@@ -21,6 +23,8 @@ BUILDERS = {
     "piadv2": lambda root: fx_piadv2.build_piadv2(root),
     "affordancenet": lambda root: fx_an.make_affordancenet(root),
     "affviz": lambda root: fx_native.build_native(root),
+    "umd": lambda root: make_umd(root),
+    "iitaff": lambda root: build_iitaff(root),
 }
 
 # Child: save a burst of edits, printing "ack <k>" after each save_labels has returned.

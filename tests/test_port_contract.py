@@ -65,10 +65,19 @@ BUILDERS = {
 # registered models whose scores do not depend on the seed (they sample nothing); none of the built-ins
 SEED_FREE: set[str] = set()
 
+# 2D models (``is_2d``: ``predict(sample, question) -> (H*W,)`` on a picture, not points): their contract is in their
+# own tests (tests/test_default_2d.py, tests/test_iagnet2d.py)
+PICTURE_MODELS = {"default-2d", "iagnet-2d"}
+
 _MODELS: dict = {}
 
 
-@pytest.fixture(params=list_models())
+def test_every_registered_model_is_covered():
+    missing = set(list_models()) - set(BUILDERS) - PICTURE_MODELS
+    assert not missing, f"{sorted(missing)} registered but with no builder in {__name__}.BUILDERS: add one"
+
+
+@pytest.fixture(params=[m for m in list_models() if m not in PICTURE_MODELS])
 def model(request, roberta, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # nothing may need CUDA
     name = request.param

@@ -146,6 +146,7 @@ class AskPanel:
         self.image_info: InteractionImage | None = None
         self._image_list: list[InteractionImage] = []
         self._thumbs: dict[int, np.ndarray] = {}   # id(answer) → the picture it answered, small
+        self._picture_captions: dict[tuple[int, int], tuple[np.ndarray, str]] = {}   # an image's 2D metrics line
         self._wanted_models: set[str] | None = None   # an address's models, some still loading
         self._build_gui()
         limit_uploads(host.client, MAX_UPLOAD, self._upload_refused)
@@ -339,13 +340,26 @@ class AskPanel:
         if info is not None and (info.subject_box or info.object_box):
             boxes = {k: v for k, v in (("subject", info.subject_box), ("object", info.object_box)) if v is not None}
         task = self.app.task_for(sample.id, aff, question=text, image=info)
-        todo, unasked, queries = [], [], {}
+        todo, unasked = [], []
+        queries: dict[str, dict] = {}
         for name in self.active_models():
             slot = self.app.models[name]
             reads = slot.inputs
             if kinds is not None and not (reads & (kinds | {"task", "knowledge"})):
                 continue
+            if slot.error is None and slot.grounds_pictures != sample.is_image:   # points vs pixels: not run
+                self.answers.pop(name, None)
+                self.reasons[name] = ("⚠ a 3D grounding model: it cannot answer on an image" if sample.is_image
+                                      else "⚠ a 2D grounding model: it answers on images, not on 3D points")
+                continue
             try:   # eval's policy: a model missing an input is not run, and says why
+                if slot.grounds_pictures:   # the picture is the sample itself: the instruction is all it asks
+                    if not text:
+                        raise MissingInput("needs an instruction", input="text")
+                    queries[name] = {}
+                    self.reasons[name] = "asking …"
+                    todo.append(name)
+                    continue
                 queries[name] = build_query(reads, task=task.id if task is not None else None, text=text,
                                             image=image, boxes=boxes,
                                             knowledge=task.knowledge if task is not None else None)
@@ -373,7 +387,8 @@ class AskPanel:
                 slot, query = self.app.models[name], queries[name]
                 t = time.perf_counter()
                 try:
-                    values = slot.predict(sample.points, **query)
+                    values = (slot.predict_picture(sample, text) if slot.grounds_pictures else
+                              slot.predict(sample.points, **query))
                 except AffvizError as exc:   # this model's failure is its pane's caption; the others still answer
                     if ticket.current and host.sample is sample:
                         self.answers.pop(name, None)
@@ -439,12 +454,31 @@ class AskPanel:
                 caption = _wrap(f"⚠ not scored: {other}") + f"\n{a.latency_ms:.0f} ms"
             else:
                 m = sample_metrics(a.values, gt) if gt is not None else None
-                caption = f"{metrics_caption(m)}\n{a.latency_ms:.0f} ms"
+                caption = f"{metrics_caption(m)}{self._picture_metrics(a.values, gt)}\n{a.latency_ms:.0f} ms"
             views.append(View(pane_key(name), name, a.values, caption=caption, query=a.query,
                               image=self._thumbnail(name, a)))
         for name in self.loading_models():
             views.append(View(pane_key(name), name, zeros, caption="loading the model …"))
         return views
+
+    def _picture_metrics(self, values: np.ndarray, gt: np.ndarray | None) -> str:
+        """On an image, one more caption line: the 2D metrics IAG-Net reports (mIoU, F^w_beta), "" otherwise."""
+        sample = self.host.sample
+        if gt is None or sample is None or sample.grid is None:
+            return ""
+        from affviz.core.metrics import miou, weighted_f_measure
+
+        # F^w_beta filters the whole image (~70 ms at 640 x 480): kept while answer and ground truth stay.
+        key = (id(values), hash(np.asarray(gt).tobytes()))
+        kept = self._picture_captions.get(key)
+        if kept is not None and kept[0] is values:   # (the answer itself is kept: its id is not reused)
+            return kept[1]
+        wfb = weighted_f_measure(values, gt, shape=(sample.grid.height, sample.grid.width))
+        text = f"\nmIoU {100 * miou(values, gt):.1f} · F^w_β {'–' if not np.isfinite(wfb) else f'{wfb:.3f}'}"
+        if len(self._picture_captions) > 16:
+            self._picture_captions.clear()
+        self._picture_captions[key] = (values, text)
+        return text
 
     def _thumbnail(self, name: str, a: Answer) -> np.ndarray | None:
         """The picture an image model's answer was asked about, small: kept with the answer (a newer pick re-asks)."""

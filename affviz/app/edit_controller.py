@@ -20,7 +20,7 @@ import numpy as np
 
 from affviz.core.editing import (
     BrushMode, Camera, Falloff, PointIndex, SelectionMode, Step, UndoStack, apply_to_selection, binarize, box_select,
-    brush, fill_region, grow, pick_ray, shrink, smooth,
+    brush, fill_region, grow, pick_ray, select_similar_color, shrink, smooth,
 )
 from affviz.core.errors import AffvizError
 from affviz.store import Draft, Edit
@@ -260,6 +260,29 @@ class EditController:
         with self.lock:
             self.require_stack()
             sel = box_select(self.require_index(), screen_min, screen_max, camera=camera, visible_only=visible_only)
+            self.selection = sel if sel.any() else None
+            return int(sel.sum())
+
+    def select_color(self, image: np.ndarray, seed: int, *, tolerance: float, contiguous: bool = True,
+                     within_selection: bool = False) -> int:
+        """Replace the selection by the pixels coloured like ``seed`` in ``image`` (the picture's (H, W, 3) RGB,
+        0-255, one pixel per point): the magic wand. ``tolerance``: Euclidean RGB distance (0-255 per channel);
+        ``contiguous``: only the region connected to the seed (4-neighbours); ``within_selection``: only inside the
+        current selection. Returns how many pixels are selected."""
+        with self.lock:
+            self.require_stack()
+            rgb = np.asarray(image)
+            if rgb.ndim < 2 or rgb.shape[0] * rgb.shape[1] != self.require_index().n:
+                raise AffvizError(f"fill by colour: the image has {rgb.shape[:2]} pixels but the channel "
+                                  f"{self.require_index().n} points (only pictures have colours to fill by)")
+            mask = None
+            if within_selection:
+                if self.selection is None:
+                    raise AffvizError("'Within selection' is on but nothing is selected: select a box or "
+                                      "polygon first")
+                mask = self.selection
+            sel = select_similar_color(rgb, int(seed), tolerance=tolerance, distance="rgb", contiguous=contiguous,
+                                       mask=mask)
             self.selection = sel if sel.any() else None
             return int(sel.sum())
 

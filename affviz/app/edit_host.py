@@ -68,6 +68,10 @@ class EditHost(Protocol):
         """The sample the panes show."""
 
     @property
+    def photo(self) -> np.ndarray | None:
+        """The shown picture's RGB as the panes draw it, (H, W, 3) uint8 (Fill by colour); None for a 3D sample."""
+
+    @property
     def affordance(self) -> str:
         """The affordance the panes show (Browse → Affordance)."""
 

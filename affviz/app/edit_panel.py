@@ -291,7 +291,7 @@ class EditPanel:
             return
         if self.ctl.dirty:  # (only reached when leaving without asking: the draft stays in the journal)
             self.ctl.close()
-        shown, _ = normalise(s.points)
+        shown, _ = normalise(s.points, picture=s.is_image)
         self.ctl.open(s, aff, shown)
         self.tools.channel_opened(s, shown)
 
@@ -346,8 +346,11 @@ class EditPanel:
             return replace(view, title=title, caption="")
         colors = self.host.colors_of(view).astype(np.float64)
         colors[sel] = 0.5 * colors[sel] + 0.5 * SELECTION_TINT
+        # A picture's colours are already blended with its photo: without values the panes draw them as they are
+        # (with them the photo would cover the tint wherever the value is 0).
+        values = None if self.host.photo is not None else view.values
         return replace(view, title=title, caption=f"{self.ctl.selected} selected", kind="colors",
-                       colors=colors.astype(np.uint8))
+                       colors=colors.astype(np.uint8), values=values, scale=view.scale or view.kind)
 
     def intercept_leave(self, sample_id: str, affordance: str) -> bool:
         """Any thread (called first by the tab's ``show_sample``, with the entry it is about to show): True, and a

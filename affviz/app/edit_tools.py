@@ -43,6 +43,8 @@ __all__ = ["EditTools"]
 
 CURSOR_COLOR = (0, 190, 255)
 FILL_IDLE = "Fill region (next click)"
+COLOR_IDLE = "Fill by colour (next click)"
+RADIUS_OBJECT, RADIUS_PIXELS = "Radius (× object size)", "Radius (pixels)"
 
 
 class EditTools:
@@ -54,6 +56,8 @@ class EditTools:
         self.client = panel.host.client
         self.ctl = panel.ctl
         self.fill_armed = False
+        self.color_armed = False                        # Fill by colour: the next click on the picture selects
+        self._pixel = 0.0                               # an image's pixel as a fraction of its size; 0 in 3D
         self.polygon: list[np.ndarray] | None = None   # polygon select: its corners so far, in the GT pane's frame
         self._polygon_node: viser.LineSegmentsHandle | None = None
         self._hit: viser.MeshHandle | None = None       # the invisible mesh that receives ctrl-drags
@@ -76,7 +80,8 @@ class EditTools:
         self.cursor = gui.add_html(cursor_html(None))
         with gui.add_folder("Brush"):
             self.mode = gui.add_dropdown("Brush mode", BRUSH_MODES, initial_value="set")
-            self.radius = gui.add_slider("Radius (× object size)", 0.01, 0.5, 0.01, 0.08)
+            # On an image the slider counts pixels (_set_radius_units); else a fraction of the object's size.
+            self.radius = gui.add_slider(RADIUS_OBJECT, 0.01, 0.5, 0.01, 0.08)
             self.strength = gui.add_slider("Strength", 0.0, 1.0, 0.05, 1.0)
             self.value = gui.add_slider("Target value", 0.0, 1.0, 0.05, 1.0)
             # Constant: a single click sets the whole dab (a smooth falloff leaves its outer half faint).
@@ -96,6 +101,19 @@ class EditTools:
                                                     "edge: where the value crosses the View threshold")
             self.fill_angle = gui.add_slider("Crease angle (°)", 5.0, 90.0, 5.0, 30.0)
             self.fill_btn = gui.add_button(FILL_IDLE)
+        # Pictures only: the magic wand on the photo's colours; its region becomes the selection.
+        self.color_folder = gui.add_folder("Fill by colour", visible=False)
+        with self.color_folder:
+            self.color_tol = gui.add_slider("Tolerance (RGB 0-255)", 0.0, 200.0, 1.0, 30.0,
+                                            hint="how far a pixel's colour may be from the clicked one: Euclidean "
+                                                 "distance of R, G, B (each 0-255); 0 = exactly that colour")
+            self.color_contiguous = gui.add_checkbox("Contiguous", True,
+                                                     hint="only the pixels connected to the clicked one; off: "
+                                                          "every similar pixel of the image")
+            self.color_within = gui.add_checkbox("Within selection", False,
+                                                 hint="only inside the current selection")
+            self.color_btn = gui.add_button(COLOR_IDLE, hint="click a pixel of the left pane: its similar-coloured "
+                                                             "region becomes the selection (then Set / Add / ...)")
         with gui.add_folder("Whole channel"):
             self.smooth_btn = gui.add_button("Smooth", hint="Laplacian smoothing of the channel")
             self.smooth_sel = gui.add_checkbox("Smooth selection only", False)
@@ -137,6 +155,7 @@ class EditTools:
         self.poly_btn.on_click(q(self.start_polygon, redraw=False))
         self.binarize_btn.on_click(q(lambda: self.ctl.binarize(self.host.threshold)))
         self.fill_btn.on_click(q(self.arm_fill, redraw=False))
+        self.color_btn.on_click(q(self.arm_color, redraw=False))
         self.copy_btn.on_click(q(self._copy_from))
         self.pred_btn.on_click(q(self._from_prediction))
         self.undo_btn.on_click(q(self.ctl.undo))
@@ -183,8 +202,37 @@ class EditTools:
     def channel_opened(self, sample: Sample, shown: np.ndarray) -> None:
         """The controller has just opened a channel of ``sample``; ``shown``: its points as the panes draw them."""
         self.fill_armed = False
+        self._disarm_color()
+        self.color_folder.visible = sample.is_image
         self.cancel_polygon()
         self._add_hit_mesh(sample, shown)
+        self._set_radius_units(sample)
+
+    def brush_radius(self) -> float:
+        """The brush radius as a fraction of the object's size (the controller's unit), whatever the slider counts."""
+        v = float(self.radius.value)
+        return v * self._pixel if self._pixel else v
+
+    def _set_radius_units(self, sample: Sample) -> None:
+        """An image's Radius slider counts pixels, a 3D object's a fraction of its size; the brush keeps its size
+        across a change of units (as near as the slider's step allows)."""
+        index = self.ctl.index
+        grid = sample.grid
+        frac = self.brush_radius()
+        pixel = 0.0
+        if grid is not None and index is not None and index.size > 0:
+            pixel = 2.0 / max(grid.width, grid.height) / index.size   # the panes draw its longer side 2 wide
+        if pixel == self._pixel:
+            return
+        self._pixel = pixel
+        r = self.radius
+        if pixel:
+            top = max(1.0, round(0.5 / pixel))                       # as the 3D slider: up to half the size
+            r.label, r.min, r.max, r.step = RADIUS_PIXELS, 0.5, top, 0.5
+            r.value = float(np.clip(round(frac / pixel * 2) / 2, 0.5, top))
+        else:
+            r.label, r.min, r.max, r.step = RADIUS_OBJECT, 0.01, 0.5, 0.01
+            r.value = float(np.clip(round(frac, 2), 0.01, 0.5))
 
     def start(self) -> None:
         """Editing began: the pointer's clicks and box selections come here."""
@@ -206,6 +254,7 @@ class EditTools:
     def stop(self) -> None:
         """Editing stopped: the pointer goes back to the tab; the hit mesh and polygon go."""
         self.fill_armed = False
+        self._disarm_color()
         self.cancel_polygon()
         self.update_cursor()
         scene = self.client.scene
@@ -268,7 +317,7 @@ class EditTools:
         return pick_ray(self.ctl.require_index(), o, d, tolerance=2 * tol, mask=mask)
 
     def _brush_kwargs(self) -> dict:
-        return dict(radius=float(self.radius.value), strength=float(self.strength.value),
+        return dict(radius=self.brush_radius(), strength=float(self.strength.value),
                     value=float(self.value.value), falloff=self.falloff.value, mode=self.mode.value)
 
     def mask(self) -> np.ndarray | None:
@@ -294,7 +343,10 @@ class EditTools:
         if i is None:
             return
         # (no ring is left at the dab: the page's own cursor follows the pointer instead)
-        if self.fill_armed:
+        if self.color_armed:
+            self._disarm_color()
+            self._select_color(i)
+        elif self.fill_armed:
             self.fill_armed = False
             self.fill_btn.label = FILL_IDLE
             self._fill(i)
@@ -369,10 +421,39 @@ class EditTools:
     def arm_fill(self) -> None:
         self.ctl.require_stack()
         self.cancel_polygon()
+        self._disarm_color()
         self.fill_armed = not self.fill_armed
         self.fill_btn.label = "Click a point to fill its region…" if self.fill_armed else FILL_IDLE
         self.panel.update_status()
         self.update_cursor()
+
+    def arm_color(self) -> None:
+        """Fill by colour: the next click on the picture selects (again: cancel)."""
+        self.ctl.require_stack()
+        if self.host.photo is None:
+            raise AffvizError("Fill by colour works on images only: this sample has no photo")
+        self.cancel_polygon()
+        self.fill_armed = False
+        self.fill_btn.label = FILL_IDLE
+        self.color_armed = not self.color_armed
+        self.color_btn.label = "Click a pixel to select its colour…" if self.color_armed else COLOR_IDLE
+        self.panel.update_status()
+        self.update_cursor()
+
+    def _disarm_color(self) -> None:
+        self.color_armed = False
+        self.color_btn.label = COLOR_IDLE
+
+    def _select_color(self, seed: int) -> None:
+        """The clicked pixel's similar-coloured region of the photo becomes the selection (Set / Add / ... next)."""
+        photo = self.host.photo
+        if photo is None:
+            raise AffvizError("Fill by colour works on images only: this sample has no photo")
+        n = self.ctl.select_color(photo, seed, tolerance=float(self.color_tol.value),
+                                  contiguous=bool(self.color_contiguous.value),
+                                  within_selection=bool(self.color_within.value))
+        if not n:
+            self.host.notify("Nothing selected", "No pixel of that colour lies inside the selection.")
 
     def _fill(self, seed: int) -> None:
         """Region growing from the clicked point, stopped where "Fill stops at" says; the region gets the Target
@@ -417,6 +498,7 @@ class EditTools:
         self.ctl.require_stack()
         self.fill_armed = False
         self.fill_btn.label = FILL_IDLE
+        self._disarm_color()
         self.polygon = []
         self.poly_ops.visible = True
         self.poly_btn.label = "Polygon: click the corners…"
@@ -478,10 +560,20 @@ class EditTools:
         self.cancel_polygon()
         self.fill_armed = False
         self.fill_btn.label = FILL_IDLE
+        self._disarm_color()
         self.mode.value = mode
         self.update_cursor()
 
     def resize(self, factor: float) -> None:
+        if self._pixel:   # an image: half-pixel steps
+            lo, hi = float(self.radius.min), float(self.radius.max)
+            v = float(self.radius.value)
+            r = float(np.clip(round(v * factor * 2) / 2, lo, hi))
+            if r == v:
+                r = float(np.clip(r + (0.5 if factor > 1 else -0.5), lo, hi))
+            self.radius.value = r
+            self.update_cursor()
+            return
         r = float(np.clip(round(float(self.radius.value) * factor, 2), 0.01, 0.5))
         if r == float(self.radius.value):
             r = float(np.clip(r + (0.01 if factor > 1 else -0.01), 0.01, 0.5))
@@ -502,9 +594,9 @@ class EditTools:
         spec = None
         index = self.ctl.index
         cam = self.camera() if self.panel.enabled and index is not None else None
-        brushing = self.polygon is None and not self.fill_armed
+        brushing = self.polygon is None and not self.fill_armed and not self.color_armed
         if cam is not None and index is not None and brushing:
-            spec = cursor_spec(index, cam, float(self.radius.value))
+            spec = cursor_spec(index, cam, self.brush_radius())
         html = cursor_html(spec)
         if html != self._cursor_sent:
             self._cursor_sent = html

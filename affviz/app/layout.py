@@ -32,15 +32,16 @@ class Cell:
     y1: float
     cx: float          # the object's centre
     cy: float
-    size: float        # the side of the square the object's silhouette must fit
+    size: float        # the side of the square the object's silhouette must fit (its unit sphere's diameter)
+    half_height: float | None = None   # how far the object reaches above and below cy (None: size / 2)
 
     @property
     def label_y(self) -> float:
-        return self.cy - self.size / 2
+        return self.cy - (self.size / 2 if self.half_height is None else self.half_height)
 
     @property
     def legend_y(self) -> float:
-        return self.cy + self.size / 2 + 0.5 * LEGEND_PX
+        return self.cy + (self.size / 2 if self.half_height is None else self.half_height) + 0.5 * LEGEND_PX
 
     @property
     def chars(self) -> int:
@@ -78,9 +79,14 @@ def free_width(width: int) -> int:
     return width - PANEL_PX if width >= 2 * PANEL_PX else width
 
 
-def grid(n: int, width: int, height: int) -> Grid:
+def grid(n: int, width: int, height: int, *, extent: tuple[float, float] = (1.0, 1.0)) -> Grid:
     """The grid of ``n`` cells that gives each object the largest square, in the free part of a canvas of
-    ``width`` x ``height`` pixels. Four panes or more always get at least two rows."""
+    ``width`` x ``height`` pixels. Four panes or more always get at least two rows.
+
+    ``extent``: the object's half width and half height on screen in units of its sphere's radius (1, 1 for an
+    object seen from anywhere; a flat picture seen face-on is as wide as its sphere and less high, or the reverse),
+    so a picture gets the largest scale its cell's width and height allow rather than a square."""
+    ex, ey = (max(float(e), 1e-6) for e in extent)
     n = max(int(n), 1)
     free = free_width(width)
     avail_h = max(height - TOP_PX - BOTTOM_PX, 60)
@@ -90,7 +96,7 @@ def grid(n: int, width: int, height: int) -> Grid:
         if n >= 4 and rows < 2:
             continue
         cw, ch = free / cols, avail_h / rows
-        size = min(0.94 * cw, ch - LABEL_LINES * LINE_PX - LEGEND_PX - 14)
+        size = min(0.94 * cw / ex, (ch - LABEL_LINES * LINE_PX - LEGEND_PX - 14) / ey)   # the sphere's diameter
         if best is None or size > best[0] + 1e-9:
             best = (size, cols, rows)
     assert best is not None, "one column always fits"   # (rows = n: never skipped)
@@ -104,7 +110,8 @@ def grid(n: int, width: int, height: int) -> Grid:
         x0 = (free - in_row * cw) / 2 + c * cw
         y0 = TOP_PX + r * ch
         cy = y0 + LABEL_LINES * LINE_PX + 8 + (ch - LABEL_LINES * LINE_PX - 8 - LEGEND_PX) / 2
-        cells.append(Cell(x0, y0, x0 + cw, y0 + ch, x0 + cw / 2, cy, size))
+        cells.append(Cell(x0, y0, x0 + cw, y0 + ch, x0 + cw / 2, cy, size,
+                          None if (ex, ey) == (1.0, 1.0) else ey * size / 2))
     return Grid(int(width), int(height), cols, rows, tuple(cells))
 
 

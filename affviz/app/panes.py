@@ -6,6 +6,11 @@ a frame (``/panes/<key>``) placed along the ray through its cell, far enough tha
 the cell; turned so the camera sees its object exactly as the centre of the view would (the same direction for all
 panes: linked rotation). The object keeps its world orientation; only the pane frames move, never the points.
 Recolouring assigns ``handle.colors`` (only colours travel); a new object re-adds the points.
+
+A picture (a 2D sample: its points are its pixels, ``(col + 0.5, row + 0.5, 0)``, y down) is drawn the same way:
+one square point per pixel, sized so they tile, coloured by its photo blended with the colour map by the value (0
+shows the photo), scaled so its longer side spans the cell and seen face-on, upright (the camera looks along +z with
+-y up on screen).
 """
 from __future__ import annotations
 
@@ -62,6 +67,7 @@ class View:
     query: str = ""                    # the question (or image name) that produced this prediction
     image: np.ndarray | None = None    # the interaction image it answered, shown in the pane
     legend: tuple = ()                 # argmax: ((name, rgb), ...)
+    scale: str = ""                    # the colour bar's kind when it is not ``kind``'s (a tinted selection: scores)
 
 
 def pane_key(name: str) -> str:
@@ -85,10 +91,43 @@ def centre_radius(points: np.ndarray) -> tuple[np.ndarray, float]:
     return best[0], best[1] or 1.0
 
 
-def normalise(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centre and scale to the unit sphere for display (the stored points are never changed)."""
+def picture_centre_radius(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """A picture's frame: the centre of its pixel grid and half its longer side, so that seen face-on it spans its
+    cell (its corners lie outside the unit sphere, but a flat picture seen face-on is no wider than its side)."""
+    pts = np.asarray(points)
+    if not len(pts):
+        return np.zeros(3), 1.0
+    # per column: numpy's min over axis 0 of an (N, 3) array is ~30x slower than over each contiguous column
+    cols = [np.ascontiguousarray(pts[:, k]) for k in range(pts.shape[1])]
+    lo = np.array([c.min() for c in cols], dtype=np.float64)
+    hi = np.array([c.max() for c in cols], dtype=np.float64)
+    return (lo + hi) / 2, float(max(hi[0] - lo[0] + 1.0, hi[1] - lo[1] + 1.0)) / 2   # pixel centres: + 1 pixel
+
+
+def normalise(points: np.ndarray, *, picture: bool = False) -> tuple[np.ndarray, float]:
+    """Centre and scale for display (the stored points are never changed): to the unit sphere, or for a picture
+    (``picture``: the points are pixels) so its longer side spans [-1, 1]."""
+    if picture:
+        centre, radius = picture_centre_radius(points)
+        return _picture_scaled(points, centre, radius), radius
     centre, radius = centre_radius(points)
     return ((np.asarray(points) - centre) / radius).astype(np.float32), radius
+
+
+def _picture_scaled(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """A picture's pixel centres for display, (points - centre) / radius, computed in float32 (the same wherever
+    it is computed: panes and editor agree): a few ms for 640 x 480 where float64 takes ~25."""
+    return (np.asarray(points, dtype=np.float32) - centre.astype(np.float32)) / np.float32(radius)
+
+
+def blend_photo(photo: np.ndarray, colors: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: the photo's pixels mixed with the overlay ``colors`` by ``weight`` (N,) in [0, 1] (0: the
+    photo, 1: the colour map)."""
+    w = np.clip(np.asarray(weight, dtype=np.float32), 0.0, 1.0)[:, None]
+    out = np.asarray(colors, dtype=np.float32) - photo    # photo + (colors - photo) * w, in place: half the passes
+    out *= w
+    out += photo
+    return np.rint(out, out=out).astype(np.uint8)
 
 
 def _serialised(method):
@@ -174,16 +213,38 @@ class Panes:
         self.latencies: deque[float] = deque(maxlen=2000)  # ms: a camera message's arrival → its pane poses queued
         self._light: viser.AmbientLightHandle | None = None
         self._marked: int | None = None      # the point the readout's cross is on
+        self._photo: np.ndarray | None = None   # a picture's (N, 3) uint8 pixels under the overlay; None in 3D
+        self._tile = 0.0                      # a picture's pixel pitch in the drawing frame (its points' size)
+        self._framed_picture = False          # whether the camera was last framed for a picture
+        self._extent = (1.0, 1.0)             # the object's half width and height on screen (lay.grid's extent)
+        self._framed_extent = self._extent    # ... when the camera was last framed
         self._lock = threading.RLock()
         client.camera.on_update(self._on_camera)
 
     # --- object ------------------------------------------------------------------------------------------
     @_serialised
-    def set_object(self, points: np.ndarray, mesh: Mesh | None) -> None:
-        """A new object: its points (as stored) and optional mesh, both shown in the same normalised pose."""
-        centre, radius = centre_radius(points)  # once: this runs on every sample switch (100k points: ~10 ms)
+    def set_object(self, points: np.ndarray, mesh: Mesh | None, *, photo: np.ndarray | None = None) -> None:
+        """A new object: its points (as stored) and optional mesh, both shown in the same normalised pose. ``photo``:
+        the object is a picture, its points its pixels (row-major) and this (H, W, 3) uint8 its RGB image, drawn
+        under every pane's colours."""
+        if photo is not None:
+            photo = np.asarray(photo)[..., :3].reshape(-1, 3).astype(np.uint8)
+            assert len(photo) == len(points), "one RGB pixel per point"
+            centre, radius = picture_centre_radius(points)
+        else:
+            centre, radius = centre_radius(points)  # once: this runs on every sample switch (100k points: ~10 ms)
+        self._photo = photo
+        self._tile = 1.0 / radius if photo is not None else 0.0   # one pixel, in the normalised frame
+        extent = (1.0, 1.0)
+        if photo is not None and len(points):   # face-on, the picture is its longer side wide (or high)
+            span = np.ptp(np.asarray(points, dtype=np.float64)[:, :2], axis=0) + 1.0
+            extent = (float(span[0]) / (2 * radius), float(span[1]) / (2 * radius))
+        if extent != self._extent:
+            self._extent = extent
+            self._grid = None   # laid out again for the new shape at the next draw
         self._frame = (centre, radius)
-        self._points = ((np.asarray(points) - centre) / radius).astype(np.float32)
+        self._points = (_picture_scaled(points, centre, radius) if photo is not None else
+                        ((np.asarray(points) - centre) / radius).astype(np.float32))
         self._mesh = None
         self._surface = None
         if mesh is not None and len(mesh.faces):
@@ -218,7 +279,38 @@ class Panes:
                     h["marker"].position = self._points[self._marked].astype(np.float64)
 
     # --- drawing -----------------------------------------------------------------------------------------
+    @property
+    def picture(self) -> bool:
+        """Whether the shown object is a picture (a 2D sample)."""
+        return self._photo is not None
+
+    @property
+    def photo(self) -> np.ndarray | None:
+        """A picture's (N, 3) uint8 pixels under the overlay, row-major; None in 3D."""
+        return self._photo
+
+    @property
+    def tile(self) -> float:
+        """A picture's pixel pitch in the drawing frame (the size its square points are drawn at); 0 in 3D."""
+        return self._tile
+
     def colors_of(self, view: View, style: Style) -> np.ndarray:
+        colors = self._overlay_of(view, style)
+        photo = self._photo
+        if photo is None or len(photo) != len(colors):
+            return colors
+        # A picture: its photo shows through where the value is 0 (a difference: where it is 0 either way).
+        if view.kind == "colors":
+            weight = view.values if view.values is not None else np.ones(len(colors), np.float32)
+        else:
+            assert view.values is not None  # a "scores" or "diff" view carries them
+            weight = np.abs(view.values)
+            if view.kind == "scores" and style.binarize:
+                weight = (view.values >= style.threshold).astype(np.float32)
+        return blend_photo(photo, colors, weight)
+
+    @staticmethod
+    def _overlay_of(view: View, style: Style) -> np.ndarray:
         if view.kind == "colors":
             assert view.colors is not None  # a "colors" view carries them
             return view.colors
@@ -230,7 +322,7 @@ class Panes:
         return cm.colorize(view.values, style.colormap)
 
     def _legend_of(self, view: View, style: Style) -> np.ndarray:
-        return legend_image(view.kind, style.colormap, style.binarize, round(float(style.threshold), 3),
+        return legend_image(view.scale or view.kind, style.colormap, style.binarize, round(float(style.threshold), 3),
                             tuple(view.legend))
 
     @_serialised
@@ -274,24 +366,26 @@ class Panes:
                                         wxyz=place.get("wxyz", (1.0, 0.0, 0.0, 0.0)))
             h["object"] = scene.add_frame(f"{base}/object", show_axes=False, wxyz=place.get("object", (1, 0, 0, 0)))
         colors = self.colors_of(view, style)
+        size = self._tile * 1.04 if self._photo is not None else style.point_size   # pixels: tiled, no gaps
         fresh = self._drawn_version.get(key) != self._sample_version or "points" not in h
         if fresh:
             for name in ("points", "mesh", "surface", "marker"):
                 if name in h:
                     h.pop(name).remove()
             h["points"] = scene.add_point_cloud(
-                f"{base}/object/points", self._points, colors, point_size=style.point_size,
-                point_shape="circle", point_shading="flat", precision="float32")
+                f"{base}/object/points", self._points, colors, point_size=size,
+                point_shape="square" if self._photo is not None else "circle", point_shading="flat",
+                precision="float32")
             if self._mesh is not None:
                 h["mesh"] = scene.add_mesh_simple(f"{base}/object/mesh", *self._mesh, color=MESH_COLOR,
                                                   opacity=0.35, visible=style.show_mesh and not style.hide_far_side)
             self._drawn_version[key] = self._sample_version
         else:
             h["points"].colors = colors
-            h["points"].point_size = style.point_size
+            h["points"].point_size = size
             if "mesh" in h:
                 h["mesh"].visible = style.show_mesh and not style.hide_far_side
-        if style.hide_far_side and "surface" not in h:
+        if style.hide_far_side and "surface" not in h and self._photo is None:
             if self._surface is None:
                 assert self._points is not None  # a sample is shown
                 self._surface = surface(self._points, self._mesh)
@@ -358,7 +452,7 @@ class Panes:
 
     def _relayout(self) -> None:
         w, h, _ = self._camera_size()
-        self._grid = lay.grid(len(self._order), w, h)
+        self._grid = lay.grid(len(self._order), w, h, extent=self._extent)
         self._placed_for = None
 
     @property
@@ -375,8 +469,14 @@ class Panes:
         cells = g.cells
         centres = zoom(lay.to_tan(np.array([[c.cx, c.cy] for c in cells]), width, height, fov))
         halves = np.array([c.size / 2 for c in cells]) * k * self._zoom
-        pos = lay.place(centres, halves)
+        if self._photo is not None:   # flat, parallel to the screen: its half side (1) spans the half cell exactly
+            z = 1.0 / np.maximum(halves, 1e-9)
+            pos = np.concatenate([centres * z[:, None], z[:, None]], axis=1)
+        else:
+            pos = lay.place(centres, halves)
         turn = lay.turn_towards(pos / np.linalg.norm(pos, axis=1, keepdims=True))
+        if self._photo is not None:   # a picture stays parallel to the screen: a rectangle, not a trapezoid
+            turn = np.tile([1.0, 0.0, 0.0, 0.0], (len(pos), 1))
         placed = {}
         for i, key in enumerate(self._order):
             c, z, q = cells[i], pos[i, 2], _q(turn[i])
@@ -524,16 +624,21 @@ class Panes:
         direction). The object's orientation never changes; only the camera moves."""
         cam = self.client.camera
         cam.fov = FOV
-        look = np.asarray(cam.look_at, dtype=np.float64) if self._framed else np.zeros(3)
-        if which == "fit" and self._framed:
-            d = -np.asarray(_q(cam.wxyz).as_matrix()[:, 2])
+        picture = self._photo is not None
+        look = np.asarray(cam.look_at, dtype=np.float64) if self._framed and not picture else np.zeros(3)
+        if picture:   # every preset: face-on and upright (rows go down the screen: -y is up)
+            d, up = np.array([0.0, 0.0, -1.0]), np.array([0.0, -1.0, 0.0])
+        elif which == "fit" and self._framed:
+            d, up = -np.asarray(_q(cam.wxyz).as_matrix()[:, 2]), self._up_vector()
         else:
-            d = self._view_direction(which)
+            d, up = self._view_direction(which), self._up_vector()
         self._framed = True
+        self._framed_picture = picture
+        self._framed_extent = self._extent
         self._pan = np.zeros(2)
         cam.min_orbit_distance = D_FIT / ZOOM[1]
         cam.max_orbit_distance = D_FIT / ZOOM[0]
-        cam.up_direction = np.asarray(self._up_vector(), dtype=np.float64)
+        cam.up_direction = np.asarray(up, dtype=np.float64)
         cam.position = tuple(look + D_FIT * d)   # viser moves look_at with position, so set look_at after it
         cam.look_at = tuple(look)
         self._look_at = look
@@ -541,8 +646,12 @@ class Panes:
 
     def frame_camera(self) -> None:
         """The first time: the default view. Afterwards the camera stays as the user left it (a new sample is
-        seen from the same direction); the grid follows the panes on its own."""
-        if not self._framed:
+        seen from the same direction); the grid follows the panes on its own. A picture of another shape than the
+        last, or the first after a 3D object, is framed face-on; the first 3D object after a picture gets the
+        default view again."""
+        picture = self._photo is not None
+        if (not self._framed or picture != self._framed_picture
+                or (picture and self._extent != self._framed_extent)):
             self.view("default")
         else:
             self.apply_camera()
@@ -564,8 +673,8 @@ class Panes:
                 along = rel @ d
                 off = np.einsum("ij,ij->i", rel, rel) - along ** 2
                 near = np.flatnonzero((off <= tolerance ** 2) & (along > 0))
-                if near.size:
-                    i = int(near[np.argmin(along[near])])
+                if near.size:   # the nearest along the ray; on a flat picture, the pixel under the ray
+                    i = int(near[np.argmin(off[near] if self._photo is not None else along[near])])
                     if best is None or along[i] < best[0]:
                         best = (float(along[i]), key, i)
             return None if best is None else (best[1], best[2])

@@ -30,6 +30,8 @@ viser_patches.install()   # before any viser server: messages are queued from th
 
 DEFAULT_MODELS = ("default-text", "default-image")   # the 3D grounding models answering when no --model is given
 DEFAULT_ACTIONABILITY = ("maal",)   # the Actions panes on at the start for articulated data (bundled weights)
+DEFAULT_2D_MODELS = ("default-2d",)   # the grounding model answering on images (2D formats) when no --model is given
+IMAGE_FORMATS = ("umd", "iitaff")    # formats whose samples are images (affviz.formats.umd / iitaff NAME)
 
 
 @dataclass(frozen=True)
@@ -44,12 +46,15 @@ class StartingPanes:
 def starting_panes(dataset: Dataset, models: list[str] | None) -> StartingPanes:
     """The one place the default panes are chosen. ``--model`` given: those models answer, as always. Without it,
     the grounding models (trained on mugs and chairs, asked by question or image) answer — except on a dataset of
-    articulated objects only (the ``partnet`` format: each sample an object with joints), where the question is
-    where and how to act: there the GT actionability map shows beside MAAL's."""
+    images (UMD, IIT-AFF: the 2D model answers) and on a dataset of articulated objects only (the ``partnet``
+    format: each sample an object with joints), where the question is where and how to act: there the GT
+    actionability map shows beside MAAL's."""
     if models:
         return StartingPanes(tuple(models))
     if dataset.format == "partnet":   # (affviz.formats.partnet.NAME; not imported for the other formats)
         return StartingPanes((), DEFAULT_ACTIONABILITY)
+    if dataset.format in IMAGE_FORMATS:   # images: a 3D model cannot answer on them
+        return StartingPanes(DEFAULT_2D_MODELS)
     return StartingPanes(DEFAULT_MODELS)
 
 
@@ -104,6 +109,31 @@ class ModelSlot:
     @property
     def error(self) -> Exception | None:
         return self._error
+
+    @property
+    def grounds_pictures(self) -> bool:
+        """Whether the model grounds instructions on 2D images (``is_2d``: it reads the sample's picture,
+        ``predict(sample, question) -> (H*W,)``); the 3D models read points and cannot answer on one. False until
+        it has loaded."""
+        return bool(getattr(self._model, "is_2d", False))
+
+    def predict_picture(self, sample: Sample, question: str) -> np.ndarray:
+        """A 2D model's per-pixel scores (H*W,) for ``question`` on the picture ``sample`` (``grounds_pictures``)."""
+        self._loaded.wait()
+        if self._model is None:
+            raise AffvizError(f"model {self.name!r} is not available: {self._error}")
+        if not self.grounds_pictures:
+            raise AffvizError(f"{self.name} grounds on 3D points, not on images")
+        with self._lock:
+            try:
+                out = self._model.predict(sample, question)  # type: ignore[arg-type]  # the 2D protocol
+            except AffvizError:
+                raise
+            except Exception as exc:
+                raise AffvizError(f"model {self.name!r} failed: {type(exc).__name__}: {exc}") from exc
+        from affviz.evaluation import checked_scores
+
+        return checked_scores(self.name, out, sample.num_points)
 
     def predict(self, points: np.ndarray, **query) -> np.ndarray:
         self._loaded.wait()

@@ -371,9 +371,15 @@ class Tab:
         except AffvizError as exc:
             self.facts.content = f"**Cannot read sample {md_code(sid)}:** {md_escape(self.app.public(exc))}"
             return
+        try:
+            photo = self._photo_of(s)
+        except AffvizError as exc:
+            self.facts.content = f"**Cannot read the image of {md_code(sid)}:** {md_escape(self.app.public(exc))}"
+            return
         self.sample = s
         self.ask.answers.clear()
-        self.panes.set_object(s.points, s.mesh)
+        self.panes.set_object(s.points, s.mesh, photo=photo)
+        self._show_controls_for(s)
         self._shown = (s.id, self.aff.value)
         self._show_facts()
         self.ask.fill_queries()
@@ -383,6 +389,18 @@ class Tab:
         self.actions.sample_shown()
         self.ask.ground()
         self.editor.sample_shown()
+
+    @staticmethod
+    def _photo_of(s: Sample) -> np.ndarray | None:
+        """A 2D sample's RGB image, (H, W, 3) uint8, checked against its pixel grid; None for a 3D sample."""
+        return s.grid.read_rgb() if s.grid is not None else None
+
+    def _show_controls_for(self, s: Sample) -> None:
+        """The View controls that mean nothing for a picture (its points tile its pixels, face-on) are hidden."""
+        three_d = not s.is_image
+        for control in (self.point_size_slider, self.mesh_on, self.far_side, self.presets):
+            if control.visible != three_d:
+                control.visible = three_d
 
     def _show_facts(self) -> None:
         s = self.sample
@@ -394,9 +412,10 @@ class Tab:
                  f" · ids containing {md_code(found)}" if found and all(found.lower() in i.lower() for i in self.ids)
                  else "")
         score = self.app.tables.score_text(self.sort.value, (s.id, self.aff.value))
+        size = (f"{s.grid.width} x {s.grid.height} pixels" if s.grid is not None else f"{s.num_points} points")
         self.facts.content = (f"Sample **{self.index + 1} of {len(self.ids)}**{where}  \n{md_code(s.id)}  \nclass "
-                              f"**{md_escape(s.object_class)}** · split **{md_escape(s.split)}** · {s.num_points} "
-                              f"points  \nlabelled: {labelled}"
+                              f"**{md_escape(s.object_class)}** · split **{md_escape(s.split)}** · {size}  \n"
+                              f"labelled: {labelled}"
                               + (f"  \nsorted by {md_escape(score)}" if score else ""))
 
     # --- drawing -----------------------------------------------------------------------------------------
@@ -421,9 +440,12 @@ class Tab:
             views.append(diff)
         if self.argmax.value and s.labels:
             names = sorted(s.labels)
-            colors, _ = cm.argmax_colors(np.stack([s.labels[a] for a in names]))
+            colors, idx = cm.argmax_colors(np.stack([s.labels[a] for a in names]))
             rgb = [tuple(int(c) for c in cm.CATEGORICAL[i % len(cm.CATEGORICAL)]) for i in range(len(names))]
-            views.append(View("argmax", "GT argmax", kind="colors", colors=colors, legend=tuple(zip(names, rgb))))
+            # A picture shows its photo where no affordance reaches the floor (the blend's weight).
+            labelled = (idx >= 0).astype(np.float32) if s.is_image else None
+            views.append(View("argmax", "GT argmax", labelled, kind="colors", colors=colors,
+                              legend=tuple(zip(names, rgb))))
             self.legend.content = "  \n".join(f"<span style='color:rgb{c}'>■</span> {md_escape(a)}"
                                               for a, c in zip(names, rgb))
         self.legend.visible = bool(self.argmax.value and s.labels)
@@ -466,7 +488,8 @@ class Tab:
     def _read_point(self, origin, direction) -> None:
         """Runs on the tab's executor: find the clicked point, mark it in every pane and show its values (a failure
         becomes a message through the executor's error handler)."""
-        hit = self.panes.pick(origin, direction, tolerance=max(0.75 * self.point_size, 0.02))
+        tol = 0.75 * self.point_size if self.panes.picture else max(0.75 * self.point_size, 0.02)   # a pixel
+        hit = self.panes.pick(origin, direction, tolerance=tol)
         self._readout_at = None if hit is None else hit[1]
         self.panes.mark(self._readout_at)
         if hit is None:
@@ -481,7 +504,9 @@ class Tab:
             self.readout.content = ""
             return
         gt = self.gt()
-        rows = [f"**Point {i}** of {md_code(self.sample.id)}", "| pane | value |", "|---|---|",
+        g = self.sample.grid
+        what = f"Pixel (row {i // g.width}, column {i % g.width})" if g is not None else f"Point {i}"
+        rows = [f"**{what}** of {md_code(self.sample.id)}", "| pane | value |", "|---|---|",
                 f"| GT · {md_escape(self.aff.value)} | {'–' if gt is None else f'{float(gt[i]):.3f}'} |",
                 *self.ask.point_rows(i, gt), *self.actions.point_rows(i, gt)]
         self.readout.content = "\n".join(rows)
@@ -515,14 +540,22 @@ class Tab:
         return self.aff.value
 
     @property
+    def photo(self) -> np.ndarray | None:
+        """The shown picture's RGB as drawn, (H, W, 3) uint8; None for a 3D sample."""
+        s, rgb = self.sample, self.panes.photo
+        if s is None or s.grid is None or rgb is None or len(rgb) != s.grid.height * s.grid.width:
+            return None
+        return rgb.reshape(s.grid.height, s.grid.width, 3)
+
+    @property
     def threshold(self) -> float:
         """View → Threshold."""
         return float(self.threshold_slider.value)
 
     @property
     def point_size(self) -> float:
-        """View → Point size."""
-        return float(self.point_size_slider.value)
+        """View → Point size; a picture's pixel pitch (its points tile it)."""
+        return self.panes.tile if self.panes.picture else float(self.point_size_slider.value)
 
     @property
     def gt_node(self) -> str:

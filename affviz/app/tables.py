@@ -232,7 +232,14 @@ class DatasetTables:
             gt = sample.labels.get(task.affordance)
             if gt is None:
                 return None
-            pred = slot.predict(sample.points, **query_of(task, slot.inputs))
+            if slot.grounds_pictures != sample.is_image:   # a 3D model on an image, or the reverse: not scored
+                return None
+            if slot.grounds_pictures:
+                if not task.question:
+                    return None
+                pred = slot.predict_picture(sample, task.question)
+            else:
+                pred = slot.predict(sample.points, **query_of(task, slot.inputs))
         except AffvizError:
             return None
         return {"task": task.id, "sample_id": task.sample_id, "object_class": sample.object_class,

@@ -1,11 +1,12 @@
 """Canonical affordance names and the per-format spellings that map to them (docs/formats.md §5)."""
 from __future__ import annotations
 
-# LASO's 18 in its index order, then the extra PIADv2 ones.
+# LASO's 18 in its index order, then the extra PIADv2 ones, then the 2D datasets' (UMD, IIT-AFF) extra ones.
 CANONICAL: tuple[str, ...] = (
     "lay", "sit", "support", "grasp", "lift", "contain", "open", "wrap_grasp", "pour", "move", "display",
     "push", "pull", "listen", "wear", "press", "cut", "stab",
     "carry", "ride", "clean", "play", "beat", "speak",
+    "scoop", "pound", "hit", "engine",
 )
 
 ALIASES: dict[str, str] = {
@@ -18,6 +19,7 @@ ALIASES: dict[str, str] = {
     "wrapgrasp": "wrap_grasp",
     "wrap-grasp": "wrap_grasp",
     "wrap grasp": "wrap_grasp",
+    "w-grasp": "wrap_grasp",   # IIT-AFF
 }
 
 

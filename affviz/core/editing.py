@@ -10,6 +10,8 @@ points (N, 3) in the *points' own frame* (the frame the values were stored with;
 - Painting: :func:`brush` (one dab), :func:`apply_to_selection`, :func:`fill_region`.
 - Selections: :func:`grow`, :func:`shrink`, :func:`select_region`, :func:`grow_region` (region growing that stops at
   creases — normals and curvature by PCA of the neighbours, :attr:`PointIndex.normals` — or at a label edge).
+- Pictures (a 2D sample: its points are its pixels, :class:`~affviz.core.sample.ImageGrid`): the magic wand
+  :func:`select_similar_color` / :func:`fill_similar_color` (RGB or CIELAB distance, contiguous or anywhere).
 - Whole channel: :func:`smooth`, :func:`binarize`.
 - :class:`UndoStack` — undo/redo as per-edit diffs, strokes grouped into one step, ``dirty`` against the saved values.
 
@@ -44,6 +46,7 @@ __all__ = [
     "brush", "falloff_weights", "apply_to_selection", "grow", "shrink", "select_region", "fill_region",
     "grow_region", "estimate_normals", "REGION_BOUNDS",
     "smooth", "binarize", "Step", "UndoStack", "FALLOFFS", "BRUSH_MODES", "SELECTION_MODES",
+    "rgb_to_lab", "select_similar_color", "fill_similar_color", "COLOR_DISTANCES",
 ]
 
 FALLOFFS = ("smooth", "linear", "constant")
@@ -64,7 +67,9 @@ class PointIndex:
     """Spatial index of one object's points, built once per object and shared by every tool.
 
     ``points`` (N, 3), any float dtype (kept as a float64 copy). ``k`` is the number of neighbours of the kNN graph
-    (capped at N - 1) used by smoothing, grow/shrink and region fill; the graph is built on first use.
+    (capped at N - 1) used by smoothing, grow/shrink and region fill; the graph is built on first use. On a
+    picture's pixel grid pass ``k=8``, the 8-neighbourhood: with 10 the tree takes 2 of the 4 pixels at distance 2
+    (ties broken by index: above and left), so smoothing would pull towards them.
 
     Attributes: ``points`` (N, 3) float64 read-only, ``n``, ``k``, ``tree`` (``scipy.spatial.cKDTree``),
     ``center`` (3,) bounding-box centre, ``size`` bounding-box diagonal (the object's scale: give UI radii as a
@@ -510,11 +515,12 @@ def visible_mask(points: np.ndarray | PointIndex, viewpoint: Camera | np.ndarray
     some unoccluded points at grazing angles, above ~300 precision loss lets occluded points through); 100 follows
     Open3D's example. Approximate at silhouettes: points a few degrees past the horizon of a curved surface can count
     as visible. Needs no camera orientation (points behind the camera count as visible: intersect with the view).
-    Falls back to all-visible for degenerate input (fewer than 4 points, all points collinear with the viewpoint)."""
+    Falls back to all-visible for degenerate input (fewer than 4 points, all points collinear with the viewpoint),
+    and returns all-visible for points on one plane (a picture's pixels: nothing of a plane is hidden by itself)."""
     p = _points_of(points) - _viewpoint(viewpoint)
     n = p.shape[0]
-    if n < 4:
-        return np.ones(n, dtype=bool)
+    if n < 4 or _planar(p):
+        return np.ones(n, dtype=bool)   # a plane (a picture's pixels) hides none of itself: skip the hull (~10 s)
     norm = np.linalg.norm(p, axis=1)
     at_eye = norm <= 0
     norm[at_eye] = 1.0
@@ -529,6 +535,15 @@ def visible_mask(points: np.ndarray | PointIndex, viewpoint: Camera | np.ndarray
     vis = vis[:n]
     vis |= at_eye
     return vis
+
+
+def _planar(p: np.ndarray) -> bool:
+    """Whether points (N, 3) lie on one plane (to float32 precision of their extent): the smallest principal axis
+    of their spread is ~0."""
+    centred = p - p.mean(axis=0)
+    cov = centred.T @ centred / len(p)
+    eig = np.linalg.eigvalsh(cov)
+    return bool(eig[-1] > 0 and eig[0] <= 1e-12 * eig[-1])
 
 
 def pick_ray(index: PointIndex, origin: np.ndarray | Sequence[float], direction: np.ndarray | Sequence[float], *,
@@ -802,6 +817,129 @@ def grow_region(index: PointIndex, seed: int, *, bound: str = "creases", max_ang
     out = np.zeros(index.n, dtype=bool)
     out[order] = True
     return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Pictures: selection by colour (a 2D sample's points are its pixels, row-major: index row * W + col)
+
+
+def _rgb_of(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) view of an RGB(A) or grey image; a clear error for anything else."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None].repeat(3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4) or img.shape[0] == 0 or img.shape[1] == 0:
+        raise ValueError(f"image must have shape (H, W, 3) (RGB), (H, W, 4) or (H, W), got {img.shape}")
+    if not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+        raise ValueError(f"image must hold numbers (RGB 0-255), got dtype {img.dtype}")
+    return img[:, :, :3]
+
+
+def rgb_to_lab(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 CIELAB (L* 0-100, D65 white) of an sRGB image with channels 0-255 (IEC 61966-2-1 transfer
+    curve, then the CIE 1976 formulas). Euclidean distance in it is ΔE*ab (CIE76): ~2.3 is a just-noticeable
+    difference, ~10 clearly another shade."""
+    rgb = _rgb_of(image)
+
+    def linear(c):
+        return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+    if rgb.dtype == np.uint8:    # a 256-entry table instead of a power per channel (~100x faster at 640 x 480)
+        lin = np.take(linear(np.arange(256, dtype=np.float32) / 255.0), rgb)
+    else:
+        lin = linear(rgb.astype(np.float32) / 255.0)
+    m = np.array([[0.4124564, 0.3575761, 0.1804375],        # linear sRGB -> XYZ, over the D65 white point
+                  [0.2126729, 0.7151522, 0.0721750],
+                  [0.0193339, 0.1191920, 0.9503041]], dtype=np.float32)
+    xyz = (lin @ m.T) / np.array([0.95047, 1.0, 1.08883], dtype=np.float32)
+    d = 6.0 / 29.0
+    f = np.where(xyz > d ** 3, np.cbrt(xyz), xyz / (3 * d * d) + 4.0 / 29.0)
+    lab = np.stack([116.0 * f[..., 1] - 16.0, 500.0 * (f[..., 0] - f[..., 1]), 200.0 * (f[..., 1] - f[..., 2])],
+                   axis=-1)
+    return lab.astype(np.float32)
+
+
+COLOR_DISTANCES = ("rgb", "lab")
+
+
+def select_similar_color(image: np.ndarray, seed: int | Sequence[int], *, tolerance: float,
+                         distance: Literal["rgb", "lab"] = "rgb", contiguous: bool = True,
+                         connectivity: Literal[4, 8] = 4, mask: np.ndarray | None = None,
+                         lab: np.ndarray | None = None) -> np.ndarray:
+    """(H*W,) bool: the magic wand. The pixels whose colour is within ``tolerance`` of the seed pixel's colour —
+    and, with ``contiguous`` (the default), connected to the seed through such pixels (``connectivity`` 4: edge
+    neighbours, 8: edges and corners) — as a point selection for :func:`apply_to_selection`, :func:`smooth`'s
+    ``mask``, :func:`grow`, like a :func:`box_select`. ``contiguous=False``: every similar pixel anywhere.
+
+    ``image`` (H, W, 3) RGB with channels 0-255 (uint8 as read; (H, W, 4) drops alpha, (H, W) is grey). ``seed``:
+    the pixel's point index ``row * W + col`` (what :func:`pick_ray` returns on the picture) or ``(row, col)``.
+    ``tolerance`` is a Euclidean colour distance, inclusive (0: exactly the seed's colour): ``distance="rgb"`` in
+    RGB units (0-255 per channel, so 0 to 441.7 = black to white; 30 ≈ one shade), ``"lab"`` in CIELAB ΔE*ab
+    (perceptual: :func:`rgb_to_lab`; pass ``lab`` precomputed to reuse it across clicks on one image). ``mask``
+    (H*W,) bool or indices limits the selection to those pixels (e.g. the current selection): the region does not
+    cross unmasked pixels, and an unmasked seed gives an empty selection, as :func:`select_region`.
+    """
+    from scipy import ndimage  # (only pictures need it)
+
+    rgb = _rgb_of(image)
+    h, w = rgb.shape[:2]
+    n = h * w
+    if isinstance(seed, (int, np.integer)):
+        s = int(seed)
+        if not 0 <= s < n:
+            raise IndexError(f"seed pixel {s} is out of range for a {w} x {h} image ({n} pixels)")
+    else:
+        row, col = (int(x) for x in seed)
+        if not (0 <= row < h and 0 <= col < w):
+            raise IndexError(f"seed pixel (row {row}, col {col}) is outside a {w} x {h} image")
+        s = row * w + col
+    tol = float(tolerance)
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tolerance must be a finite colour distance >= 0, got {tolerance}")
+    if distance not in COLOR_DISTANCES:
+        raise ValueError(f"unknown colour distance {distance!r}; choose one of {', '.join(COLOR_DISTANCES)}")
+    if connectivity not in (4, 8):
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity}")
+    if distance == "lab":
+        c = rgb_to_lab(rgb) if lab is None else np.asarray(lab, dtype=np.float32)
+        if c.shape != (h, w, 3):
+            raise ValueError(f"lab has shape {c.shape}, expected {(h, w, 3)} (rgb_to_lab of this image)")
+        c = c.reshape(n, 3)
+        d2 = ((c - c[s]) ** 2).sum(axis=1)
+        similar = d2 <= tol * tol                          # (equal RGB gives equal Lab: 0 stays exact)
+    else:
+        flat = rgb.reshape(n, 3)
+        seed_rgb = flat[s].astype(np.int64)
+        if flat.dtype == np.uint8:   # squared differences from tables per channel: exact, ~30x faster than int math
+            table = ((np.arange(256, dtype=np.int64)[:, None] - seed_rgb[None, :]) ** 2).astype(np.int32)
+            d2 = sum(np.take(table[:, k], flat[:, k]) for k in range(3))
+        else:
+            d2 = ((flat.astype(np.float64) - flat[s].astype(np.float64)) ** 2).sum(axis=1)
+        similar = d2 <= tol * tol
+    if mask is not None:
+        m = _bool_mask(mask, n)
+        if not m[s]:
+            return np.zeros(n, dtype=bool)
+        similar &= m
+    if not contiguous:
+        return similar
+    structure = ndimage.generate_binary_structure(2, 1 if connectivity == 4 else 2)
+    labels, _ = ndimage.label(similar.reshape(h, w), structure=structure)
+    flat = labels.reshape(n)
+    return flat == flat[s]
+
+
+def fill_similar_color(values: np.ndarray, image: np.ndarray, seed: int | Sequence[int], *, tolerance: float,
+                       value: float = 1.0, mode: SelectionMode = "set", **options) -> tuple[np.ndarray, np.ndarray]:
+    """Bucket fill by colour: :func:`apply_to_selection` (``mode``, ``value``) on the :func:`select_similar_color`
+    region of ``seed`` (``options``: its ``distance``, ``contiguous``, ``connectivity``, ``mask``, ``lab``). Returns
+    (new values (H*W,), indices (M,))."""
+    v = _values_of(values)
+    rgb = _rgb_of(image)
+    if v.shape[0] != rgb.shape[0] * rgb.shape[1]:
+        raise ValueError(f"values has {v.shape[0]} entries but the image has {rgb.shape[0] * rgb.shape[1]} pixels")
+    region = select_similar_color(rgb, seed, tolerance=tolerance, **options)
+    return apply_to_selection(v, region, mode=mode, value=value)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -342,7 +342,8 @@ def build_demo(source: Path, out: Path, *, progress: bool = True, selection: Seq
     ``source``: a folder with the package's ``.sh3f`` catalogues anywhere below it (``dpkg-deb -x`` output) or
     unzipped catalogue folders. ``out`` must be empty, missing, or an earlier build (it is replaced whole; the
     new dataset is written next to it first). ``selection``: the models (default: :data:`specs.SELECTION`).
-    ``images``: render interaction images (default: when ``affviz.demo.render`` exists).
+    ``images``: render interaction images, and the 2D set ``out/2d`` (:mod:`affviz.demo.build2d`) with the same
+    renderer (default: when ``affviz.demo.render`` exists).
     The summary: counts, bytes on disk, seconds, and whether images were made.
     """
     start = time.perf_counter()
@@ -417,12 +418,17 @@ def build_demo(source: Path, out: Path, *, progress: bool = True, selection: Seq
     if out.exists():
         shutil.rmtree(out)
     stage.rename(out)
+    pictures = 0
+    if render is not None:   # the 2D set is drawn from these objects by the same renderer: rebuilt with them
+        from affviz.demo.build2d import build_2d
+
+        pictures = int(build_2d(out, out / "2d", progress=progress).get("images", 0))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return {
         "out": str(out), "samples": len(objects), "classes": len({o.spec.cls for o in objects}),
         "affordances": len(vocabulary), "pairs": len(pairs), "questions": len(pairs) * NUM_QUESTIONS,
         "splits": {sp: sum(1 for v in splits.values() if v == sp) for sp in ("train", "test")},
-        "images": len(image_entries),
+        "images": len(image_entries), "images_2d": pictures,
         "images_skipped": None if render is not None else (
             "affviz.demo.render is not there yet" if images is None else "images=False"),
         "bytes": size, "seconds": round(time.perf_counter() - start, 1),

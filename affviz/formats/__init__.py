@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 from pathlib import Path
 
@@ -18,13 +19,22 @@ FORMATS: dict[str, str] = {
     "piad": "affviz.formats.piad",
     "piadv2": "affviz.formats.piadv2",
     "partnet": "affviz.formats.partnet",   # a folder of PartNet-Mobility objects (before affviz: they hold meshes)
+    "umd": "affviz.formats.umd",           # 2D: images with per-pixel masks (before affviz: it opens image folders)
+    "iitaff": "affviz.formats.iitaff",
     "affviz": "affviz.formats.native",
 }
+
+
+def _installed(name: str) -> bool:
+    """Whether the format's module is there (one being written may not be yet: sniffing must not break on it)."""
+    return importlib.util.find_spec(FORMATS[name]) is not None
 
 
 def format_module(name: str):
     if name not in FORMATS:
         raise UnknownFormatError(f"unknown format {name!r}", fix=f"use one of {', '.join(FORMATS)}")
+    if not _installed(name):
+        raise UnknownFormatError(f"the {name} format is not installed (no module {FORMATS[name]})")
     return importlib.import_module(FORMATS[name])
 
 
@@ -37,12 +47,13 @@ def detect_format(path: str | Path) -> str:
         raise UnknownFormatError("a dataset is a folder, not a file", file=root,
                                  fix=f"open its folder: {root.parent}")
     for name in FORMATS:
-        if format_module(name).detect(root):
+        if _installed(name) and format_module(name).detect(root):
             return name
     raise UnknownFormatError(
-        "not a dataset folder of any known format (LASO, PIAD, PIADv2, 3D AffordanceNet, PartNet-Mobility, "
-        "affviz)", file=root,
-        fix="point at the folder holding anno_*.pkl, Data/ or *_data.pkl, or a folder of meshes/point clouds")
+        "not a dataset folder of any known format (LASO, PIAD, PIADv2, 3D AffordanceNet, PartNet-Mobility, UMD, "
+        "IIT-AFF, affviz)", file=root,
+        fix="point at the folder holding anno_*.pkl, Data/ or *_data.pkl, object folders of *_label.mat, rgb/ "
+            "with affordances_labels/, or a folder of meshes/point clouds")
 
 
 def open_dataset(path: str | os.PathLike, *, format: str | None = None, **options) -> Dataset:  # noqa: A002 - API name

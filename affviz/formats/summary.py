@@ -8,7 +8,7 @@ import numpy as np
 
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import POSITIVE
-from affviz.core.sample import InteractionImage
+from affviz.core.sample import ImageGrid, InteractionImage
 from affviz.formats.dataset import Dataset
 
 
@@ -27,6 +27,9 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
     pairs_with_images: set[tuple[str, str]] = set()
     read_errors: list[dict] = []
     images: dict[int, InteractionImage] = {}   # every interaction image once (samples of a class share theirs)
+    grids: list[ImageGrid] = []                 # 2D samples: the picture each is
+    grid_sizes: Counter = Counter()
+    grids_with_instructions = 0
     ids = ds.ids
     for sid in (progress(ids) if progress else ids):
         try:
@@ -36,6 +39,10 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
             continue
         for img in s.images:
             images.setdefault(id(img), img)
+        if s.grid is not None:
+            grids.append(s.grid)
+            grid_sizes[f"{s.grid.width} x {s.grid.height}"] += 1
+            grids_with_instructions += any(s.questions.values())
         samples_per_split[s.split] += 1
         for aff, values in s.labels.items():
             if np.any(values >= POSITIVE):
@@ -53,10 +60,14 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
     todo = list(images.values())
     for img in (progress(todo) if progress and todo else todo):
         _check_image(img, read_errors)
+    for grid in (progress(grids) if progress and grids else grids):
+        _check_grid(grid, read_errors)
     # Read after the loops: backends record problems they find while reading samples, boxes and images.
     problems = [p.as_dict() for p in ds.problems]
     problems += [e for e in read_errors if e not in problems]
     tasks_per_split = {split: len(ts) for split, ts in tasks.items()}
+    extra = {"images": {"count": len(grids), "sizes": dict(grid_sizes.most_common()),
+                        "with_instructions": grids_with_instructions}} if grids else {}
     return {
         "path": str(ds.root),
         "format": ds.format,
@@ -74,7 +85,22 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
         },
         "unsaved_edits": len(ds.unsaved),
         "problems": problems,
+        **extra,
     }
+
+
+def _check_grid(grid: ImageGrid, errors: list[dict]) -> None:
+    """A 2D sample's picture decodes in full at the size its format read from the header."""
+    from affviz.core.images import check_image
+
+    try:
+        size = check_image(grid.path)
+    except AffvizError as exc:
+        errors.append({"file": exc.file, "entry": exc.entry, "message": exc.problem, "fix": exc.fix})
+        return
+    if size != (grid.width, grid.height):
+        errors.append({"file": str(grid.path), "entry": None, "message": f"decodes to {size[0]} x {size[1]}, "
+                       f"not the {grid.width} x {grid.height} of its header", "fix": "restore the image"})
 
 
 def _check_image(img: InteractionImage, errors: list[dict]) -> None:
@@ -106,6 +132,10 @@ def format_summary(info: dict) -> str:
     for split in info["tasks_per_split"]:
         lines.append(f"  {split:<10} {info['samples_per_split'].get(split, 0):>7} {info['tasks_per_split'][split]:>8}")
     lines.append(f"classes ({len(info['classes'])}): {', '.join(info['classes'])}")
+    if "images" in info:   # a 2D dataset: its samples are images
+        im = info["images"]
+        sizes = ", ".join(f"{size}: {n}" for size, n in im["sizes"].items())
+        lines.append(f"{im['count']} images ({sizes}), {im['with_instructions']} with instructions")
     lines.append(f"affordances ({len(info['affordances'])}), samples with points >= 0.5:")
     width = max((len(a) for a in info["affordances"]), default=0)
     for a in info["affordances"]:

@@ -20,7 +20,8 @@ from affviz.models.base import GroundingModel
 
 _FACTORIES: dict[str, Callable[..., GroundingModel]] = {}
 _BUILTIN_MODULES = ("affviz.models.default_text", "affviz.models.default_image", "affviz.models.pointrefer",
-                    "affviz.models.iagnet", "affviz.models.great")
+                    "affviz.models.iagnet", "affviz.models.great", "affviz.models.default_2d",
+                    "affviz.models.iagnet2d")
 
 
 class ModelError(AffvizError):

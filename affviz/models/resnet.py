@@ -1,4 +1,5 @@
-"""ResNet-18 with torchvision's state-dict names, and the reference ports' image encoder (no torchvision import).
+"""ResNet-18 and ResNet-50 with torchvision's state-dict names, and the reference ports' image encoder (no
+torchvision import). ResNet-50 (``Bottleneck`` blocks, the stride on the 3x3 conv) is IAG-Net 2D's backbone.
 
 IAG-Net (``yyvhang/IAGNet``, ``model/IAGNet.py``) and GREAT (``yawen-shao/GREAT_code``, ``model/GREAT.py``) share
 one ``Img_Encoder``: ``self.model = torchvision.models.resnet18()`` (its ``relu`` replaced by a non-inplace ReLU,
@@ -13,9 +14,11 @@ and returns the layer4 map, (B, 512, H/32, W/32) — (B, 512, 7, 7) at 224 x 224
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from torch import Tensor, nn
 
-__all__ = ["BasicBlock", "ResNet18", "ImgEncoder"]
+__all__ = ["BasicBlock", "ResNet18", "ImgEncoder", "Bottleneck", "ResNet50"]
 
 
 class BasicBlock(nn.Module):
@@ -79,3 +82,69 @@ class ImgEncoder(nn.Module):
 
     def forward(self, img: Tensor) -> Tensor:
         return self.model.features(img)
+
+
+class Bottleneck(nn.Module):
+    """torchvision's ``Bottleneck`` (expansion 4, stride on ``conv2``): ``conv1..3, bn1..3, downsample.{0,1}``."""
+
+    expansion = 4
+
+    def __init__(self, in_ch: int, width: int, stride: int = 1):
+        super().__init__()
+        out_ch = width * self.expansion
+        self.conv1 = nn.Conv2d(in_ch, width, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.conv2 = nn.Conv2d(width, width, 3, stride=stride, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width)
+        self.conv3 = nn.Conv2d(width, out_ch, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(out_ch)
+        self.relu = nn.ReLU()
+        self.downsample = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False),
+                                            nn.BatchNorm2d(out_ch))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.relu(self.bn2(self.conv2(out)))
+        return self.relu(self.bn3(self.conv3(out)) + identity)
+
+
+class ResNet50(nn.Module):
+    """ResNet-50 with torchvision's names; :meth:`levels` -> [Res_1, Res_2, Res_3, Res_4] (strides 4 .. 32).
+    ``fc`` is kept (unused) so torchvision's ImageNet state dict loads strictly."""
+
+    def __init__(self, base_width: int = 64, blocks: Sequence[int] = (3, 4, 6, 3), num_classes: int = 1000):
+        super().__init__()
+        if len(blocks) != 4 or min(blocks) < 1 or base_width < 1:
+            raise ValueError(f"ResNet needs 4 stages of >= 1 block and a positive width, got {blocks}, {base_width}")
+        w = int(base_width)
+        self.conv1 = nn.Conv2d(3, w, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w)
+        self.relu = nn.ReLU()
+        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
+        in_ch = w
+        for i, n in enumerate(blocks):
+            width = w * 2 ** i
+            layers = [Bottleneck(in_ch, width, 1 if i == 0 else 2)]
+            in_ch = width * Bottleneck.expansion
+            layers += [Bottleneck(in_ch, width) for _ in range(n - 1)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*layers))
+        self.channels = [w * 2 ** i * Bottleneck.expansion for i in range(4)]
+        self.avgpool = nn.AdaptiveAvgPool2d(1)
+        self.fc = nn.Linear(in_ch, num_classes)
+        for m in self.modules():  # torchvision's initialisation
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def levels(self, x: Tensor) -> list[Tensor]:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        out = []
+        for name in ("layer1", "layer2", "layer3", "layer4"):
+            x = getattr(self, name)(x)
+            out.append(x)
+        return out
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc(self.avgpool(self.levels(x)[-1]).flatten(1))

@@ -36,11 +36,12 @@ CHANGE_TOL = 24    # a pixel whose colour moved further than this (any channel) 
 
 # --- the server process ------------------------------------------------------------------------------------
 class AffvizServer:
-    """``python -m affviz serve PATH --port 0 --model ...`` in a subprocess; its output is kept for messages."""
+    """``python -m affviz serve PATH --port 0 --model ...`` in a subprocess; its output is kept for messages.
+    ``module``: the module run instead of ``affviz`` (one that wraps affviz's command line)."""
 
     def __init__(self, dataset: Path, models: list[str], *, start_timeout: float = HANG_S,
-                 extra_args: tuple[str, ...] = ()):
-        cmd = [sys.executable, "-m", "affviz", "serve", str(dataset), "--port", "0", *extra_args]
+                 extra_args: tuple[str, ...] = (), module: str = "affviz"):
+        cmd = [sys.executable, "-m", module, "serve", str(dataset), "--port", "0", *extra_args]
         for m in models:
             cmd += ["--model", m]
         env = dict(os.environ, PYTHONUNBUFFERED="1")

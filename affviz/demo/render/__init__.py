@@ -64,6 +64,8 @@ How a picture is made
 Known limits: the agent is stylised (no clothes folds, no facial expressions); hands are real-sized, so they dwarf
 espresso cups; a cavity behind a closed door (``contain`` of an oven) gets a hand holding a ball up beside it.
 ``render_debug`` returns the same picture with its masks, background layer and camera (for tests and tuning).
+``render_object`` draws the object alone as staged for the same picture, with the triangle and barycentric point
+each anti-aliasing sample shows (the demo's 2D set, ``affviz.demo.build2d``, turns them into part masks).
 
 Modules
 -------
@@ -88,7 +90,7 @@ from .meshes import Mesh
 from .planners import planner_for
 from .scene import Scene
 
-__all__ = ["render_interaction", "render_debug"]
+__all__ = ["render_interaction", "render_debug", "render_object"]
 
 
 def _scene(vertices, faces, contact, affordance, view, seed):
@@ -127,6 +129,26 @@ def render_debug(vertices, faces, contact, affordance, *, view, size=224, seed=0
     res["contact_visible"] = (scene.visible(scene.contact) if scene.view_camera is not None
                               else np.ones(len(scene.contact), bool))
     return res
+
+
+def render_object(vertices, faces, contact, affordance, *, view, size=224, seed=0):
+    """The object alone, staged and seen as in :func:`render_interaction` (same viewpoint, pose, look and floor)
+    but without the agent or props, framed on the object; for 2D part masks. Returns a dict with ``image`` (PIL
+    RGB), ``obj_cov`` and, per 2x sample (``(2 size, 2 size)``, the anti-aliasing grid: output pixel (r, c) is
+    samples [2r:2r+2, 2c:2c+2]), ``sample_corners`` (the indices into ``vertices`` of the object triangle the
+    sample shows, -1 where it shows no object) and ``sample_bary`` (the hit point's barycentrics in it), so the
+    hit point is ``bary @ vertices[corners]`` in the frame of the given ``vertices`` even when the object was
+    re-posed for the action."""
+    scene = _scene(vertices, faces, contact, affordance, view, seed)
+    planner_for(scene.affordance)(scene)
+    scene.capsules.rows = []
+    scene.props = []
+    scene.frame_points = []
+    res = compose(scene, size, surface=True)
+    face = res.pop("sample_face")
+    corners = np.where((face >= 0)[..., None], scene.mesh.faces[np.maximum(face, 0)], -1)
+    return {"image": res["image"].convert("RGB"), "obj_cov": res["obj_cov"], "sample_corners": corners,
+            "sample_bary": res.pop("sample_bary")}
 
 
 def render_interaction(vertices, faces, contact, affordance: str, *, view: int, size: int = 224, seed: int = 0):

@@ -71,10 +71,12 @@ def shade(n_cam, rays_cam, light, amb=0.36, kd=0.68):
     return amb + kd * lam + 0.12 * fill
 
 
-def compose(scene, size, layers=False):
+def compose(scene, size, layers=False, surface=False):
     """Draw the scene at 2x and box-filter it to ``size``: a dict with ``image``, the coverage ``obj_cov`` /
     ``agent_cov`` (fraction of each output pixel), the framing camera ``cam`` and, with ``layers``, the
-    ``background``."""
+    ``background``. With ``surface``, also what each of the 2x samples shows of the object: ``sample_face``
+    ((2 size, 2 size) index into ``scene.mesh.faces``, -1 where the object is not seen) and ``sample_bary``
+    (the hit point's perspective-correct barycentrics in that face)."""
     look = scene.look
     cam1 = framing_camera(scene, size)
     cam = cam1.scaled(2)
@@ -143,6 +145,9 @@ def compose(scene, size, layers=False):
     cov_obj = objpix.reshape(size, 2, size, 2).mean((1, 3))
     cov_ag = (agentpix | (edge & ~show_mesh)).reshape(size, 2, size, 2).mean((1, 3))
     res = dict(image=out, obj_cov=cov_obj, agent_cov=cov_ag, cam=cam1)
+    if surface:     # the object's faces come first in F, so a face id of an object pixel indexes m.faces
+        res["sample_face"] = np.where(objpix, fid, -1)
+        res["sample_bary"] = bary
     if layers:
         res["background"] = Image.fromarray((np.clip(bg, 0, 1) * 255 + 0.5).astype(np.uint8)).resize(
             (size, size), Image.Resampling.BOX)
