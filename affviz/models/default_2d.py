@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affviz.core.errors import AffvizError
+from affviz.models.actionability import seeded
 from affviz.models.image_encoder import ImageEncoder, as_rgb, prepare_image
 from affviz.models.picture import PictureModel, sample_picture
 from affviz.models.registry import register_model
@@ -238,8 +239,7 @@ def train_default_2d(dataset: str | os.PathLike | object = DEMO_2D, *, out: str 
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+        with seeded(seed):
             return _train(ds, root, cfg, epochs=epochs, seed=seed, batch=batch, lr=lr, max_steps=max_steps,
                           split=split, progress=progress, evaluate=evaluate, card=card, command=command, out=out,
                           flip=flip)

@@ -71,6 +71,7 @@ from torch import Tensor, nn
 
 from affviz.core.errors import AffvizError
 from affviz.core.sample import Sample
+from affviz.models.actionability import seeded
 from affviz.models.picture import PictureModel, sample_picture
 from affviz.models.resnet import ResNet50
 from affviz.models.registry import ModelError, register_model
@@ -339,8 +340,7 @@ class IAGNet2DModel(PictureModel):
         """A fresh network (BERT's weights from the folder when ``weights``; the rest seeded random)."""
         cfg = {**DEFAULTS, **(config or {})}
         bert_model, tokenizer = load_bert(bert, weights=weights)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+        with seeded(seed):
             net = IAGNet2D(bert_model, **cfg)
         return cls(net, tokenizer, config=cfg, parser=load_parser(parser))
 
@@ -428,8 +428,7 @@ def train_iagnet2d(items: Sequence[tuple[Sample, str, str]], *, bert: str | os.P
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+        with seeded(seed):
             model = IAGNet2DModel.build(bert, config=config, seed=seed, parser=parser)
             if backbone is not None:
                 from affviz.models.checkpoints import load_weights, read_checkpoint
