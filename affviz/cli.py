@@ -1,5 +1,5 @@
-"""The ``affviz`` command: ``serve``, ``info``, ``eval``, ``predict``, ``models``, ``train``, ``build-demo``,
-``journal``, ``bench``, ``simulate``."""
+"""The ``affviz`` command: ``serve``, ``info``, ``eval``, ``predict``, ``highlight-search``, ``models``, ``train``,
+``build-demo``, ``journal``, ``bench``, ``simulate``."""
 from __future__ import annotations
 
 import argparse
@@ -64,14 +64,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return run(["--list"] if args.list else args.names, as_json=args.json, quick=args.quick)
 
 
-def _open_models(specs: list[str], text_encoder: Path | None = None) -> list:
-    """The models of repeated ``--model`` options, with labels made unique for the table; ``text_encoder`` goes to
-    the ports that take one."""
+def _open_models(specs: list[str], args: argparse.Namespace) -> list:
+    """The models of repeated ``--model`` options, with labels made unique for the table; the model options
+    (``--text-encoder``, ``--clip``, ``--prompts``) go to the models that take them."""
     from affviz.models.registry import open_model, unique_label
 
     models: list = []
     for spec in specs:
-        m = open_model(spec, text_encoder=text_encoder)
+        m = open_model(spec, options=_model_options(args))
         m.name = unique_label(m.name, {o.name for o in models})
         models.append(m)
     return models
@@ -102,7 +102,7 @@ def _cmd_eval_2d(args: argparse.Namespace) -> int:
     if len(ds) and not ds[0].is_image:
         raise AffvizError("--task 2d evaluates images, and this dataset holds 3D objects", file=args.path,
                           fix="give a UMD or IIT-AFF folder, or a folder with a 2d/ set (the demo: static/demo)")
-    models = _open_models(args.model, args.text_encoder)
+    models = _open_models(args.model, args)
 
     def predictor(model):
         return lambda sample, task: model.predict(sample, task.question)
@@ -131,7 +131,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if b not in ("class", "affordance"):
             raise AffvizError(f"--by {b!r}: give class, affordance or class,affordance")
     seeds = protocol_seeds(ds.format, votes=args.votes)
-    models = _open_models(args.model, args.text_encoder)
+    models = _open_models(args.model, args)
     quiet_stdout = args.json == "-"
     if args.noise_sweep is not None:
         rhos = tuple(float(x) for x in args.noise_sweep.split(",")) if args.noise_sweep else None
@@ -163,13 +163,44 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from affviz.formats import open_dataset
 
     ds = open_dataset(args.path, format=args.format)
-    [model] = _open_models([args.model], args.text_encoder)
+    [model] = _open_models([args.model], args)
     seeds = protocol_seeds(ds.format, votes=args.votes)
     m = save_predictions(ds, model, args.out, spec=args.model, split=args.split, seeds=seeds,
                          overwrite=args.overwrite)
     print(f"affviz: wrote {m['tasks']} predictions of {model.name} to {args.out}"
           + (f" ({len(m['skipped'])} tasks skipped, e.g. {m['skipped'][0]['task']}: {m['skipped'][0]['reason']})"
              if m["skipped"] else ""))
+    return 0
+
+
+def _comma_list(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _cmd_highlight_search(args: argparse.Namespace) -> int:
+    from affviz.formats import open_dataset
+    from affviz.highlight_search import highlight_search
+    from affviz.models.registry import open_model
+
+    grid = {k: _comma_list(getattr(args, k)) for k in ("lr", "depth", "augs", "views", "strategy")}
+    try:
+        seeds = [int(s) for s in _comma_list(args.seeds)]
+    except ValueError:
+        raise AffvizError(f"bad --seeds {args.seeds!r}", fix="a comma list of integers, e.g. 0 or 0,1,2") from None
+    if args.steps is not None and args.steps < 1:
+        raise AffvizError(f"--steps must be at least 1, got {args.steps}")
+    from affviz.highlight_search import grid_configs, search_tasks
+
+    grid_configs(grid)     # a bad grid, or a split without tasks, is refused before the CLIP is loaded
+    ds = open_dataset(args.path, format=args.format)
+    search_tasks(ds, args.split, affordance=args.affordance, object_class=args.object_class)
+    model = open_model(args.model, options=_model_options(args))
+    res = highlight_search(ds, model, grid, split=args.split, seeds=seeds, out=args.out, steps=args.steps,
+                           affordance=args.affordance, object_class=args.object_class, spec=args.model,
+                           options=_model_options(args))
+    print(f"affviz: {res.ran} run(s) made, {res.reused} reused from {args.out} ({len(res.runs)}/{res.total} done)",
+          file=sys.stderr)
+    print(json.dumps(res.as_dict(), indent=2, default=float) if args.json else res.format())
     return 0
 
 
@@ -204,7 +235,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model,
                  token=args.token, allow_add_model=args.allow_add_model or (),
-                 allow_model_code=args.allow_model_code, text_encoder=args.text_encoder)
+                 allow_model_code=args.allow_model_code, model_options=_model_options(args))
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -242,10 +273,20 @@ MODEL_HELP = ("a registered model (affviz models), NAME=CHECKPOINT, module:facto
               "predictions (repeatable)")
 
 
-def _add_text_encoder(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--text-encoder", type=Path, default=None, metavar="DIR",
-                   help="folder with RoBERTa's config.json and tokenizer files, for the reference ports "
-                        "(or set AFFVIZ_ROBERTA)")
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    """``--text-encoder``, ``--clip``, ``--prompts`` (registry.MODEL_OPTIONS): files some models read."""
+    from affviz.models.registry import MODEL_OPTIONS
+
+    for option, help_text in MODEL_OPTIONS.items():
+        p.add_argument("--" + option.replace("_", "-"), type=Path, default=None,
+                       metavar="DIR" if option == "text_encoder" else "PATH", help=help_text)
+
+
+def _model_options(args: argparse.Namespace) -> dict[str, Path]:
+    """The model options given on the command line, by factory keyword."""
+    from affviz.models.registry import MODEL_OPTIONS
+
+    return {o: getattr(args, o) for o in MODEL_OPTIONS if getattr(args, o, None) is not None}
 
 
 def _cmd_models(args: argparse.Namespace) -> int:
@@ -276,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "model; give PATH before this option); default: registered models only")
     s.add_argument("--allow-model-code", action="store_true",
                    help="let visitors add module:factory models (runs any importable code: trusted visitors only)")
-    _add_text_encoder(s)
+    _add_model_options(s)
     s.set_defaults(func=_cmd_serve)
 
     i = sub.add_parser("info", help="what a dataset holds, and every problem found in it")
@@ -313,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="2d: IAG-Net 2D's mIoU and F^w_beta per affordance and object on images (PATH, or its 2d/ "
                         "set); actionability: MAAL's F-score and sample-success on an articulated dataset (its own "
                         "options: `affviz eval --task actionability --help`)")
-    _add_text_encoder(e)
+    _add_model_options(e)
     e.set_defaults(func=_cmd_eval)
 
     r = sub.add_parser("predict", help="save a model's predictions of every task as a folder that eval and serve "
@@ -325,8 +366,49 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--votes", type=int, default=None, metavar="N", help="as for eval")
     r.add_argument("--overwrite", action="store_true", help="replace the predictions already in --out")
     r.add_argument("--format", default=None, help=FORMAT_HELP)
-    _add_text_encoder(r)
+    _add_model_options(r)
     r.set_defaults(func=_cmd_predict)
+
+    from affviz.highlight_search import PAPER_GRID, grid_size
+
+    def grid_default(key: str) -> str:
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in PAPER_GRID[key])
+
+    hs = sub.add_parser("highlight-search", help="the highlighter paper's grid search on a validation split: IoU at "
+                                                 "each configuration's best threshold and aIoU, resumable",
+                        description=f"Runs the Point Cloud Affordance Highlighter with every configuration of the "
+                                    f"grid (learning rate x depth x augmentations x views x prompt strategy) on every "
+                                    f"task of --split and prints the paper's tables (Tables 2-5): per configuration "
+                                    f"the best threshold, the IoU there and the aIoU over thresholds 0 ... 0.99 "
+                                    f"(step 0.01), then the best configuration per object. The default grid is the "
+                                    f"paper's: {grid_size()} configurations per task, each a 500-step optimisation, "
+                                    f"so {grid_size() * 500:,} steps per task: hours to days for a split on a CPU "
+                                    f"(`affviz bench highlighter` gives the time per step); narrow it with the "
+                                    f"options below. Each run is saved in --out as it ends: run the same command "
+                                    f"again to go on after a stop.")
+    hs.add_argument("path", type=Path)
+    hs.add_argument("--split", default="val", help="the validation split (default val)")
+    hs.add_argument("--model", default="highlighter", metavar="MODEL",
+                    help="the highlighter or a factory of it (module:factory); default highlighter")
+    hs.add_argument("--lr", default=grid_default("lr"), help="learning rates (default %(default)s)")
+    hs.add_argument("--depth", default=grid_default("depth"), help="network depths (default %(default)s)")
+    hs.add_argument("--augs", default=grid_default("augs"), help="augmentations per view (default %(default)s)")
+    hs.add_argument("--views", default=grid_default("views"), help="views (default %(default)s)")
+    hs.add_argument("--strategy", default=grid_default("strategy"),
+                    help="prompt strategies (default %(default)s)")
+    hs.add_argument("--affordance", default=None, help="only the tasks of this affordance")
+    hs.add_argument("--class", dest="object_class", default=None, metavar="CLASS",
+                    help="only the tasks of this object class")
+    hs.add_argument("--steps", type=int, default=None, metavar="N",
+                    help="steps per run (default: the model's, 500 for highlighter as the paper)")
+    hs.add_argument("--seeds", default="0", help="seeds; a run's probabilities are their mean (default 0)")
+    hs.add_argument("--out", type=Path, default=Path("highlight-search"),
+                    help="where the runs are kept, one file each (default ./highlight-search); the same --out "
+                         "resumes")
+    hs.add_argument("--json", action="store_true", help="print the tables' figures as JSON instead")
+    hs.add_argument("--format", default=None, help=FORMAT_HELP)
+    _add_model_options(hs)
+    hs.set_defaults(func=_cmd_highlight_search)
 
     t = sub.add_parser("train", add_help=False, help="train a default model (default-text, default-image, "
                                                      "default-2d), IAG-Net 2D (iagnet-2d) or an actionability model "

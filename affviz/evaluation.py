@@ -62,11 +62,12 @@ def load_image(image: InteractionImage) -> np.ndarray:
     return read_image(image.path)
 
 
-def query_of(task: Task, inputs: frozenset[str]) -> dict:
+def query_of(task: Task, inputs: frozenset[str], object_class: str | None = None) -> dict:
     """The keyword arguments of ``predict`` for this task, restricted to what the model reads
-    (:func:`affviz.models.base.build_query`: a missing question or image raises ``MissingInput``)."""
+    (:func:`affviz.models.base.build_query`: a missing question or image raises ``MissingInput``); ``object_class``
+    is the sample's, for the models reading the ``target``."""
     return build_query(inputs, task=task.id, text=task.question, image=task.image, knowledge=task.knowledge,
-                       entry=task.id)
+                       target={"affordance": task.affordance, "shape": object_class}, entry=task.id)
 
 
 def run_tasks(ds: Dataset, model, tasks: Sequence[Task], *, seeds: Sequence[int] = (0,), progress: bool = True,
@@ -85,7 +86,7 @@ def run_tasks(ds: Dataset, model, tasks: Sequence[Task], *, seeds: Sequence[int]
         try:
             sample = ds.sample(task.sample_id)
             points = sample.points if points_of is None else points_of(task, sample.points)
-            query = query_of(task, model.inputs)
+            query = query_of(task, model.inputs, sample.object_class)
             pred = np.mean([checked_scores(model.name, model.predict(points, seed=s, **query), len(points),
                                            entry=task.id)
                             for s in seeds], axis=0).astype(np.float32)

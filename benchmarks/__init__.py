@@ -14,7 +14,8 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
-MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability", "image2d")
+MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability", "image2d",
+           "highlighter")
 BENCHMARKS: dict[str, Callable[..., list[Result]]] = {}
 
 

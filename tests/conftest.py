@@ -108,7 +108,26 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_eval_2d_cli.py",  # 3-4 s each (a subprocess imports torch and the model)
     "tests/test_demo2d.py::test_a_build_is_deterministic_and_does_not_replace_a_foreign_folder",  # 3 s
     "tests/test_demo2d.py::test_rows_name_known_affordances_with_an_instruction_and_the_split_of_the_3d_object",  # 2 s
+    "tests/test_highlighter_cli.py",  # 4-23 s each (subprocesses import torch and transformers)
+    # 24 s
+    "tests/test_highlight_search.py::test_a_search_killed_half_way_resumes_to_the_table_of_an_unstopped_one",
+    # 16 s
+    "tests/test_highlight_search.py::test_the_tables_of_a_2x1_grid_match_a_hand_computation_and_a_second_run_does_nothing",
+    # 4 s
+    "tests/test_highlight_search.py::test_a_search_stopped_after_one_run_resumes_and_a_wider_grid_reuses_the_runs_it_shares",
+    "tests/test_highlighter.py::test_toy_scorer_highlights_the_known_region",  # 8 s
+    "tests/test_highlight_panel.py",  # 10-13 s (a real App and viser server per test)
+    "tests/test_clip_loader.py::test_a_tiny_random_clip_folder_loads_frozen_with_its_own_input_size",  # 6 s (fixture)
 })
+
+
+@pytest.fixture(scope="session")
+def clip_folder(tmp_path_factory) -> Path:
+    """A tiny random-weight transformers CLIP folder (``write_clip_folder``): the highlighter's CLIP in the tests,
+    as ``--clip`` / ``$AFFVIZ_CLIP``. Nothing is downloaded."""
+    from affviz.benchmarks.fixtures import write_clip_folder
+
+    return write_clip_folder(tmp_path_factory.mktemp("clip"))
 
 
 @pytest.fixture(scope="module")

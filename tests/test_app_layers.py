@@ -25,9 +25,11 @@ LAYER = {
     "edit_panel": 7, "ask_panel": 7, "metrics_panel": 7, "export": 7, "urlstate": 7,   # the tab's parts
     "parts_panel": 7,                                # the tab's Parts folder (articulated samples)
     "actions_panel": 7,                              # the tab's Actions folder (actionability, proposals, Try it)
+    "highlight_panel": 7,                            # the tab's Highlighter folder (a progressive model's live run)
     "edit_tools": 6, "edit_saving": 6,               # the edit panel's parts
     "tables": 6,                                     # the dataset metrics, computed (the metrics panel draws them)
     "edit_host": 5,                                  # the edit panel's door to its tab (protocols)
+    "panel_host": 5,                                 # every folder's door to its tab (the protocols' base)
     "edit_geometry": 5,                              # the edit tools' hit mesh and outlines (no viser)
     "panes": 4,                                      # drawing the panes (the edit tools draw in its frame)
     "layout": 3, "legends": 3,                       # the panes' parts

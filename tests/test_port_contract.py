@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import random
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,6 +54,16 @@ def _great(roberta):
     return GREATModel.random(roberta, seed=11)
 
 
+def _highlighter(roberta):
+    import tempfile
+
+    from affviz.benchmarks.fixtures import write_clip_folder
+    from affviz.models.highlighter import create
+
+    clip = write_clip_folder(Path(tempfile.mkdtemp(prefix="affviz-contract-clip-")))
+    return create(clip=clip, steps=3, size=32, views=1, augs=1, width=16, depth=1, features=16)
+
+
 # name -> builder(roberta folder); the built-in defaults load their shipped weights (in the repository)
 BUILDERS = {
     "default-text": lambda roberta: create_model("default-text"),
@@ -60,6 +71,7 @@ BUILDERS = {
     "pointrefer": _pointrefer,
     "iagnet": _iagnet,
     "great": _great,
+    "highlighter": _highlighter,
 }
 
 # registered models whose scores do not depend on the seed (they sample nothing); none of the built-ins
@@ -99,6 +111,8 @@ def _query(model, n):
         query["boxes"] = dict(BOXES)
     if "knowledge" in model.inputs:
         query["knowledge"] = copy.deepcopy(KNOWLEDGE)
+    if "target" in model.inputs:
+        query["target"] = {"affordance": "grasp", "shape": "mug"}
     return points, query
 
 

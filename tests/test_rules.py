@@ -265,8 +265,8 @@ def test_the_text_encoder_reaches_only_the_factories_that_take_one(monkeypatch, 
     monkeypatch.setitem(registry._FACTORIES, "rules-with-encoder", with_encoder)
     monkeypatch.setitem(registry._FACTORIES, "rules-without", without)
     monkeypatch.delenv("AFFVIZ_ROBERTA", raising=False)
-    registry.open_model("rules-with-encoder", text_encoder=tmp_path)
-    registry.open_model("rules-without", text_encoder=tmp_path)
+    registry.open_model("rules-with-encoder", options={"text_encoder": tmp_path})
+    registry.open_model("rules-without", options={"text_encoder": tmp_path})
     assert seen == {"with": tmp_path, "without": {}}
     from affviz.cli import build_parser
 

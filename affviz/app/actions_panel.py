@@ -16,22 +16,20 @@ The panel knows its tab only through :class:`ActionsHost`; everything slow runs 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import viser
 
+from affviz.app.panel_host import PanelHost
 from affviz.app.panes import View
 from affviz.app.text import md_escape
 from affviz.core import colormaps as cm
 from affviz.core.errors import AffvizError
 from affviz.core.metrics import metrics_caption, sample_metrics
-from affviz.core.sample import Sample
 from affviz.formats.partnet import PRIMITIVES   # (sim's, without loading SAPIEN)
 
 if TYPE_CHECKING:
-    from affviz.app.executor import TabExecutor
     from affviz.app.posing import Articulation
 
 MODELS = {"maal": "MAAL", "where2act-critic": "Where2Act critic", "random-actions": "random actions"}
@@ -82,24 +80,8 @@ def outcome_text(hit: Any, part: str, kind: str) -> str:
     return f"failed: {motion}, but not in the {hit.primitive} direction (Where2Act's rule)"
 
 
-class ActionsHost(Protocol):
-    """What the Actions folder may read and call on its tab."""
-
-    @property
-    def client(self) -> viser.ClientHandle:
-        """The tab's browser: the folder's widgets and the glyphs go there."""
-
-    @property
-    def executor(self) -> TabExecutor:
-        """The tab's one thread: maps, proposals, simulation and the animation run there."""
-
-    @property
-    def sample(self) -> Sample | None:
-        """The sample the panes show."""
-
-    @property
-    def affordance(self) -> str:
-        """The channel the ground-truth pane shows (Browse → Affordance)."""
+class ActionsHost(PanelHost, Protocol):
+    """What the Actions folder may read and call on its tab, besides :class:`~affviz.app.panel_host.PanelHost`'s."""
 
     @property
     def colormap(self) -> str:
@@ -123,14 +105,6 @@ class ActionsHost(Protocol):
 
     def pane_node(self, key: str) -> str:
         """The scene name of pane ``key``'s object frame (nodes under it follow the pane)."""
-
-    def guarded(self, fn: Callable) -> Callable:
-        """``fn`` as a widget callback: only the visitor's events reach it, an error becomes a message."""
-
-    def notify(self, title: str, body: str, *, error: bool = False) -> None: ...
-
-    def redraw(self) -> None:
-        """Redraw every pane (a map arrived, a pane came or went)."""
 
 
 class ActionsPanel:

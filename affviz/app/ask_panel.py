@@ -14,7 +14,6 @@ from __future__ import annotations
 import sys
 import textwrap
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -25,6 +24,7 @@ from PIL import Image, ImageDraw
 
 from affviz.app.access import limit_uploads
 from affviz.app.executor import Ticket
+from affviz.app.panel_host import PanelHost
 from affviz.app.panes import View, pane_key
 from affviz.app.text import md_code, md_escape
 from affviz.core.errors import AffvizError
@@ -34,9 +34,7 @@ from affviz.core.sample import InteractionImage
 from affviz.models.base import MissingInput, build_query
 
 if TYPE_CHECKING:
-    from affviz.app.executor import TabExecutor
     from affviz.app.server import App
-    from affviz.core.sample import Sample
 
 __all__ = ["AskHost", "AskPanel", "Answer", "MAX_UPLOAD", "draw_boxes"]
 
@@ -44,6 +42,7 @@ MAX_UPLOAD = 20 * 1024 * 1024
 UPLOADED = "(uploaded image)"
 FROM_TEXT = "(folder or module:factory below)"
 NO_METRICS = "Metrics appear once a model has answered."   # the Metrics folder before any answer
+PRESS_HIGHLIGHT = "press Highlight (Highlighter folder) to run it"   # a progressive model's pane before a run
 # Enter in the Question box presses Ground. viser's hotkeys skip text fields, and a form's submit could overtake the
 # field's last keystroke (the panel keeps only the newest pending message), so a page script clicks the button once
 # the field's value has gone out. The Html widget sets innerHTML, which runs no <script>: an image's onerror does.
@@ -69,6 +68,11 @@ class Answer:
 
 # The action primitives' gerunds (Where2Act's names: "pulling", "pushing-left"), said as a verb in a question.
 GERUND_VERBS = {"pushing": "push", "pulling": "pull"}
+
+
+def took(ms: float) -> str:
+    """An answer's time as a pane says it: "84 ms", or "47 s" from 10 s on (a highlighter run takes minutes)."""
+    return f"{ms:.0f} ms" if ms < 10_000 else f"{ms / 1e3:.0f} s"
 
 
 def default_question(affordance: str, object_class: str) -> str:
@@ -101,36 +105,12 @@ def draw_boxes(image: np.ndarray, subject, obj, *, max_side: int = 320) -> np.nd
     return np.asarray(im)
 
 
-class AskHost(Protocol):
-    """What the Ask folder may read and call on its tab."""
-
-    @property
-    def client(self) -> viser.ClientHandle:
-        """The tab's browser: the folder's widgets are added there."""
+class AskHost(PanelHost, Protocol):
+    """What the Ask folder may read and call on its tab, besides :class:`~affviz.app.panel_host.PanelHost`'s."""
 
     @property
     def app(self) -> App:
         """The server's shared state: the models, the dataset's tasks and images, what the page may load."""
-
-    @property
-    def executor(self) -> TabExecutor:
-        """The tab's one thread: the models answer there."""
-
-    @property
-    def sample(self) -> Sample | None:
-        """The sample the panes show."""
-
-    @property
-    def affordance(self) -> str:
-        """The affordance the panes show (Browse → Affordance)."""
-
-    def guarded(self, fn: Callable) -> Callable:
-        """``fn`` as a widget callback: only the visitor's events reach it, an error becomes a message."""
-
-    def notify(self, title: str, body: str, *, error: bool = False) -> None: ...
-
-    def redraw(self) -> None:
-        """Redraw every pane and the metrics."""
 
 
 class AskPanel:
@@ -347,6 +327,10 @@ class AskPanel:
             reads = slot.inputs
             if kinds is not None and not (reads & (kinds | {"task", "knowledge"})):
                 continue
+            if slot.error is None and slot.progressive:   # minutes per answer: the Highlighter folder runs it
+                if name not in self.answers:   # (its answer, once there, stays: it is for this sample)
+                    self.reasons[name] = PRESS_HIGHLIGHT
+                continue
             if slot.error is None and slot.grounds_pictures != sample.is_image:   # points vs pixels: not run
                 self.answers.pop(name, None)
                 self.reasons[name] = ("⚠ a 3D grounding model: it cannot answer on an image" if sample.is_image
@@ -415,6 +399,18 @@ class AskPanel:
 
         host.executor.latest(job)
 
+    def put_answer(self, name: str, answer: Answer | None, reason: str | None = None) -> None:
+        """Model ``name``'s answer for the shown sample, from outside the Ask folder (the Highlighter folder's run):
+        ``answer``, or None with ``reason`` as its pane's caption. The status follows; nothing is redrawn. Runs on
+        the tab's executor."""
+        if answer is None:
+            self.answers.pop(name, None)
+            self.reasons[name] = reason or PRESS_HIGHLIGHT
+        else:
+            self.reasons.pop(name, None)
+            self.answers[name] = answer
+        self.show_answers()
+
     def show_answers(self) -> None:
         """The Ask folder's status: per active model its latency, or why it has no answer (as its pane says)."""
         lines = []
@@ -424,7 +420,7 @@ class AskPanel:
                 lines.append(f"**{md_escape(name)}**: {md_escape(self.reasons.get(name, 'asking …'))}")
                 continue
             other = self.withheld(name)
-            lines.append(f"**{md_escape(name)}**: {a.latency_ms:.0f} ms"
+            lines.append(f"**{md_escape(name)}**: {took(a.latency_ms)}"
                          + (f" · ⚠ not scored: {md_escape(other)}" if other else ""))
         lines += [f"**{md_escape(name)}**: loading the model …" for name in self.loading_models()]
         self.status.content = "  \n".join(lines)
@@ -451,10 +447,10 @@ class AskPanel:
                 continue
             other = self.withheld(name)
             if other is not None:   # not silently scored against labels of another affordance
-                caption = _wrap(f"⚠ not scored: {other}") + f"\n{a.latency_ms:.0f} ms"
+                caption = _wrap(f"⚠ not scored: {other}") + f"\n{took(a.latency_ms)}"
             else:
                 m = sample_metrics(a.values, gt) if gt is not None else None
-                caption = f"{metrics_caption(m)}{self._picture_metrics(a.values, gt)}\n{a.latency_ms:.0f} ms"
+                caption = f"{metrics_caption(m)}{self._picture_metrics(a.values, gt)}\n{took(a.latency_ms)}"
             views.append(View(pane_key(name), name, a.values, caption=caption, query=a.query,
                               image=self._thumbnail(name, a)))
         for name in self.loading_models():

@@ -6,49 +6,28 @@ The panel knows its tab only through :class:`PartsHost`; the kinematics are :mod
 """
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 import viser
 
-from affviz.app.executor import Ticket, TabExecutor
+from affviz.app.executor import Ticket
+from affviz.app.panel_host import PanelHost
 from affviz.app.panes import View
 from affviz.app.posing import Articulation, is_articulated
 from affviz.app.text import md_escape
 from affviz.core.errors import AffvizError
-from affviz.core.sample import Sample
 
 AXIS_COLOR = (255, 140, 0)
 AXIS_HALF = 1.25         # half the drawn axis' length, in the panes' units (the object's radius is 1): it sticks out
 
 
-class PartsHost(Protocol):
-    """What the Parts folder may read and call on its tab."""
-
-    @property
-    def client(self) -> viser.ClientHandle:
-        """The tab's browser: the folder's widgets and the axes go there."""
-
-    @property
-    def executor(self) -> TabExecutor:
-        """The tab's one thread: posing runs there."""
-
-    @property
-    def sample(self) -> Sample | None:
-        """The sample the panes show."""
+class PartsHost(PanelHost, Protocol):
+    """What the Parts folder may read and call on its tab, besides :class:`~affviz.app.panel_host.PanelHost`'s."""
 
     @property
     def gt_node(self) -> str:
         """The scene name of the ground-truth pane's object frame (the axes are drawn under it)."""
-
-    def guarded(self, fn: Callable) -> Callable:
-        """``fn`` as a widget callback: only the visitor's events reach it, an error becomes a message."""
-
-    def notify(self, title: str, body: str, *, error: bool = False) -> None: ...
-
-    def redraw(self) -> None:
-        """Redraw every pane (the Parts pane comes and goes with Colour by part)."""
 
     def move_object(self, points: np.ndarray, mesh_vertices: np.ndarray | None) -> None:
         """The shown object posed anew: its points (as stored, same order) and mesh vertices, in every pane."""

@@ -7,9 +7,10 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import viser
@@ -64,9 +65,9 @@ class ModelSlot:
     Until it has loaded, ``name`` is the spec's name and ``inputs`` is empty; then they are the model's own label
     (see ``open_model``) and inputs, or ``error`` says why it could not load."""
 
-    def __init__(self, spec: str, *, text_encoder: Path | None = None):
+    def __init__(self, spec: str, *, options: Mapping[str, object] | None = None):
         self.spec = spec
-        self.text_encoder = text_encoder   # --text-encoder: the RoBERTa folder, for the ports that take one
+        self.options = dict(options or {})   # the model options (--text-encoder, --clip, --prompts): open_model's
         # The name before "=" (ModelSpec.split: pure; ModelSpec.parse would import every built-in model here, seconds
         # that would hold up App.__init__); the model's own label (ModelSpec.label) comes once it has loaded.
         self.name = ModelSpec.split(spec)[0]
@@ -89,7 +90,7 @@ class ModelSlot:
         from affviz.models.registry import open_model
 
         try:
-            self._model = open_model(self.spec, text_encoder=self.text_encoder)
+            self._model = open_model(self.spec, options=self.options)
             self.inputs = frozenset(self._model.inputs)
             self.name = self._model.name
         except Exception as exc:  # noqa: BLE001 — shown in the page, the server keeps serving
@@ -116,6 +117,71 @@ class ModelSlot:
         ``predict(sample, question) -> (H*W,)``); the 3D models read points and cannot answer on one. False until
         it has loaded."""
         return bool(getattr(self._model, "is_2d", False))
+
+    @property
+    def progressive(self) -> bool:
+        """Whether the model optimises on each object at test time (``progressive``: the highlighter, minutes per
+        answer): the page runs it on request, in the background with progress and Stop — never on a sample switch
+        or in the dataset's tables. False until it has loaded."""
+        return bool(getattr(self._model, "progressive", False))
+
+    def progressive_config(self) -> dict:
+        """A progressive model's parameters as loaded (its ``HighlightConfig`` as a dict, and its prompt
+        ``strategy``): the Highlighter folder's defaults."""
+        model = self._progressive_model()
+        return {**asdict(model.config), "strategy": getattr(model, "strategy", None)}
+
+    def progressive_prompt(self, strategy: str, *, text: str | None, target: dict | None) -> str:
+        """The prompt a progressive model optimises for with ``strategy`` (AffvizError when there is none: an
+        empty question for "question", no affordance for the others)."""
+        return self._variant(strategy, {}).prompt_for(text=text, target=target)
+
+    def run_progressive(self, points: np.ndarray, *, strategy: str, changes: Mapping[str, object],
+                        text: str | None, target: dict | None, seed: int, callback: Callable[[Any], object],
+                        stop: threading.Event, waiting: Callable[[], None]) -> tuple[Any, dict] | None:
+        """One optimisation of a progressive model with ``strategy`` and parameters ``changes`` (``with_config``'s)
+        on ``points``: ``(its HighlightResult, the parameters it ran with)``. Runs on the caller's thread (a tab's
+        run thread) and holds the slot's lock the whole run: one run of a model at a time over all tabs, since each
+        would take every core. ``waiting()`` is called once when another run holds it; ``stop`` set while waiting:
+        None (nothing ran). ``callback(progress)`` as :func:`affviz.models.highlighter.highlight` (truthy: stop)."""
+        variant = self._variant(strategy, changes)   # bad parameters: AffvizError before any wait
+        told = False
+        while not self._lock.acquire(timeout=0.1):
+            if stop.is_set():
+                return None
+            if not told:
+                told = True
+                waiting()
+        try:
+            if stop.is_set():
+                return None
+            try:
+                result = variant.run(points, text=text, target=target, seed=seed, callback=callback)
+            except AffvizError:
+                raise
+            except Exception as exc:
+                raise AffvizError(f"model {self.name!r} failed: {type(exc).__name__}: {exc}") from exc
+        finally:
+            self._lock.release()
+        return result, asdict(variant.config)
+
+    def _progressive_model(self) -> Any:
+        self._loaded.wait()
+        if self._model is None:
+            raise AffvizError(f"model {self.name!r} is not available: {self._error}")
+        if not self.progressive:
+            raise AffvizError(f"{self.name} answers at once: it is not optimised on each object")
+        return self._model
+
+    def _variant(self, strategy: str, changes: Mapping[str, object]) -> Any:
+        """The progressive model with another prompt strategy and parameters (its ``with_config``)."""
+        model = self._progressive_model()
+        try:
+            return model.with_config(strategy=strategy, **changes)
+        except AffvizError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise AffvizError(f"bad {self.name} parameters: {exc}") from exc
 
     def predict_picture(self, sample: Sample, question: str) -> np.ndarray:
         """A 2D model's per-pixel scores (H*W,) for ``question`` on the picture ``sample`` (``grounds_pictures``)."""
@@ -235,11 +301,11 @@ class PageModels:
 
 class App:
     def __init__(self, dataset: Dataset, models: list[str], *, read_only: bool = False,
-                 page_models: PageModels | None = None, text_encoder: Path | None = None,
+                 page_models: PageModels | None = None, model_options: Mapping[str, object] | None = None,
                  actionability: tuple[str, ...] = ()):
         self.dataset = dataset
         self.actionability = tuple(actionability)   # the Actions panes each tab opens with (starting_panes)
-        self.text_encoder = text_encoder
+        self.model_options = dict(model_options or {})   # what every model slot's open_model gets
         self.read_only = read_only
         self.page_models = page_models or PageModels()
         self.server: viser.ViserServer | None = None   # set by start_server (for who-is-connected look-ups)
@@ -257,7 +323,7 @@ class App:
         self._adding: set[str] = set()
         self.tabs: dict[int, Tab] = {}  # the open tabs (start_server fills it): a save refreshes the others
         self._page_reports: dict[str, Callable[[str], None]] = {}   # tab secret -> what reads its page's address
-        self._from_command_line = [ModelSlot(spec, text_encoder=text_encoder) for spec in models]
+        self._from_command_line = [ModelSlot(spec, options=self.model_options) for spec in models]
         self._loading.extend(self._from_command_line)
         for slot in self._from_command_line:
             slot.start(self._model_loaded)
@@ -286,7 +352,7 @@ class App:
 
     def _tell_tabs_models_changed(self) -> None:
         for tab in list(self.tabs.values()):
-            tab.ask.models_changed()
+            tab.models_changed()
 
     def expect_page_report(self, on_report: Callable[[str], None]) -> str:
         """A secret for one tab's page to report its address with (see :mod:`affviz.app.urlstate`); ``on_report``
@@ -413,7 +479,7 @@ class App:
             finally:
                 self._adding.discard(spec)
 
-        ModelSlot(spec, text_encoder=self.text_encoder).start(loaded)
+        ModelSlot(spec, options=self.model_options).start(loaded)
 
     def follow_journal(self, *, every: float = 1.0) -> None:
         """Show saves made by other processes sharing the dataset (another ``affviz serve``, a script) and changes
@@ -495,7 +561,7 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
     def _(client: viser.ClientHandle) -> None:
         """Runs on viser's callback threads: a new browser tab."""
         tab = tabs[client.client_id] = Tab(app, client)
-        tab.ask.models_changed()   # a model that finished loading while the tab was built, before it was listed
+        tab.models_changed()   # a model that finished loading while the tab was built, before it was listed
 
     @server.on_client_disconnect
     def _(client: viser.ClientHandle) -> None:
@@ -510,7 +576,7 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
 
 def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_only: bool = False,
           models: list[str] | None = None, token: str | None = None, allow_add_model=(),
-          allow_model_code: bool = False, text_encoder: Path | None = None) -> int:
+          allow_model_code: bool = False, model_options: Mapping[str, object] | None = None) -> int:
     """``affviz serve``. ``token``: the access token (default ``$AFFVIZ_TOKEN``; made up when bound beyond
     loopback); ``allow_add_model``: folders the page may load checkpoints and prediction folders from;
     ``allow_model_code``: the page may load ``module:factory`` specs."""
@@ -527,7 +593,7 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
     ds = open_dataset(path or DEMO_DATASET)
     panes = starting_panes(ds, models)
     app = App(ds, list(panes.models), read_only=read_only, actionability=panes.actionability,
-              page_models=PageModels(allow_add_model, code=allow_model_code), text_encoder=text_encoder)
+              page_models=PageModels(allow_add_model, code=allow_model_code), model_options=model_options)
     server, _ = start_server(app, host=host, port=port, token=token)
     port = server.get_port()
     wildcard = host in ("0.0.0.0", "::", "")

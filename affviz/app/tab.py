@@ -4,6 +4,8 @@ The tab is the host of its parts, each of which knows it only through a narrow d
 callbacks, in the manner of the nerfstudio viewer's ``ControlPanel``):
 
 - :class:`~affviz.app.ask_panel.AskPanel` (the Ask folder: questions, images, models, their answers; ``AskHost``);
+- :class:`~affviz.app.highlight_panel.HighlightPanel` (the Highlighter folder: a progressive model's live run, Stop,
+  Save as prediction; ``HighlightHost``);
 - :class:`~affviz.app.metrics_panel.MetricsPanel` (the dataset metrics in the Metrics folder; ``MetricsHost``);
 - :class:`~affviz.app.export.ExportPanel` (the Export folder's downloads; ``ExportHost``);
 - :class:`~affviz.app.edit_panel.EditPanel` (the Edit labels folder; :class:`~affviz.app.edit_host.EditHost`).
@@ -21,9 +23,10 @@ import numpy as np
 import viser
 
 from affviz.app.actions_panel import ActionsPanel
-from affviz.app.ask_panel import NO_METRICS, AskPanel
+from affviz.app.ask_panel import NO_METRICS, Answer, AskPanel
 from affviz.app.executor import TabExecutor
 from affviz.app.export import ExportPanel
+from affviz.app.highlight_panel import HighlightPanel
 from affviz.app.metrics_panel import MetricsPanel
 from affviz.app.panes import Panes, Style, View
 from affviz.app.parts_panel import PartsPanel
@@ -152,6 +155,9 @@ class Tab:
             gui.add_command(label, hotkey=key, modifier=mod).on_trigger(g(lambda _, fn=fn: fn()))
 
         self.ask = AskPanel(self)   # the Ask folder (its door to the tab: the AskHost block below)
+        # the Highlighter folder (shown while a progressive model is loaded; its door: the HighlightHost block)
+        self.highlighter = HighlightPanel(self)
+        self.ask.question.on_update(g(lambda _: self.highlighter.refresh_prompt()))   # the "question" prompt
 
         with gui.add_folder("View"):
             self.cmap = gui.add_dropdown("Colour map", cm.COLORMAPS, initial_value="grey-red")
@@ -376,13 +382,16 @@ class Tab:
         except AffvizError as exc:
             self.facts.content = f"**Cannot read the image of {md_code(sid)}:** {md_escape(self.app.public(exc))}"
             return
-        self.sample = s
-        self.ask.answers.clear()
+        with self._draw_lock:   # atomic with put_answer: a run's late answer is never put on the new sample
+            self.sample = s
+            self.ask.answers.clear()
+            self.highlighter.sample_shown()   # its run (on the sample or affordance shown before) stops
         self.panes.set_object(s.points, s.mesh, photo=photo)
         self._show_controls_for(s)
         self._shown = (s.id, self.aff.value)
         self._show_facts()
         self.ask.fill_queries()
+        self.highlighter.refresh_prompt()
         self.redraw()
         self.panes.frame_camera()
         self.parts.sample_shown()
@@ -516,6 +525,7 @@ class Tab:
         runs on the executor; an answer nobody will see is dropped."""
         if self.url is not None:
             self.url.close()
+        self.highlighter.close()
         self.editor.close()
         self.executor.latest(lambda _ticket: None)   # replaces a queued ask; a running one sees it is not current
         self.executor.shutdown()
@@ -655,6 +665,33 @@ class Tab:
 
     def pane_node(self, key: str) -> str:
         return self.panes.object_node(key)
+
+    # --- HighlightHost: the Highlighter folder's door (affviz.app.highlight_panel); client, app, executor, sample,
+    # affordance, read_only, guarded, notify and redraw are above.
+    @property
+    def question(self) -> str:
+        """Ask → Question (the "question" prompt strategy's text)."""
+        return str(self.ask.question.value)
+
+    def put_answer(self, name: str, values: np.ndarray | None, *, still: Callable[[], bool], latency_ms: float = 0.0,
+                   query: str = "", affordance: str | None = None, reason: str | None = None) -> bool:
+        """Model ``name``'s answer in the Ask folder (``values`` as an ``Answer``, or None with ``reason``) if
+        ``still()`` holds — checked in the draw lock, which :meth:`show_sample` holds while it switches the sample
+        and clears the answers; Edit → Prediction follows. Runs on the tab's executor."""
+        with self._draw_lock:
+            if not still():
+                return False
+            answer = None if values is None else Answer(values, latency_ms, query, affordance)
+            self.ask.put_answer(name, answer, reason)
+        self.editor.predictions_changed()
+        return True
+
+    def models_changed(self) -> None:
+        """Any thread (a model's loading thread, a new tab): a model finished loading; the Ask folder offers it and
+        the Highlighter folder shows for a progressive one (both on the tab's executor)."""
+        self.ask.models_changed()
+        if not self.executor.stopping:
+            self.executor.submit(self.highlighter.models_changed)
 
     # --- AskHost, MetricsHost, ExportHost: the other parts' doors (ask_panel, metrics_panel, export) ----------
     # client, app, executor, sample, affordance, dataset, guarded, notify, redraw, views, colors_of and show_group

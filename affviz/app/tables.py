@@ -234,12 +234,14 @@ class DatasetTables:
                 return None
             if slot.grounds_pictures != sample.is_image:   # a 3D model on an image, or the reverse: not scored
                 return None
+            if slot.progressive:   # minutes per task (the highlighter): affviz eval scores it, not the page
+                return None
             if slot.grounds_pictures:
                 if not task.question:
                     return None
                 pred = slot.predict_picture(sample, task.question)
             else:
-                pred = slot.predict(sample.points, **query_of(task, slot.inputs))
+                pred = slot.predict(sample.points, **query_of(task, slot.inputs, sample.object_class))
         except AffvizError:
             return None
         return {"task": task.id, "sample_id": task.sample_id, "object_class": sample.object_class,

@@ -11,7 +11,7 @@ from affviz.core.arrays import label_fault
 from affviz.core.errors import AffvizError
 from affviz.core.sample import Box, InteractionImage
 
-INPUTS = frozenset({"text", "image", "boxes", "knowledge"})
+INPUTS = frozenset({"text", "image", "boxes", "knowledge", "target"})
 
 
 _SCORES_LEAD = {"type": "something that is not real numbers", "shape": "scores of the wrong shape",
@@ -49,15 +49,17 @@ class MissingInput(AffvizError):
 
 def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | None = None,
                 image: np.ndarray | InteractionImage | None = None, boxes: Mapping[str, Box | None] | None = None,
-                knowledge: dict | None = None, entry: object = None) -> dict:
+                knowledge: dict | None = None, target: Mapping[str, str | None] | None = None,
+                entry: object = None) -> dict:
     """The keyword arguments of ``predict`` for a model reading ``inputs``: what it reads, nothing else.
 
     One policy for ``affviz eval``, training's check and the viewer: a model whose question, image or task is
     missing is not run — :class:`MissingInput` says which (eval lists the task as skipped, the viewer says it in the
     model's pane). ``task`` is a task id (saved predictions answer by it); ``image`` an (H, W, 3) array or a
     dataset's :class:`InteractionImage`, read only when the model reads images, its boxes then the default
-    ``boxes``; ``boxes`` drops unknown (None) boxes; ``knowledge`` is passed when given. ``entry`` names the task
-    in the error.
+    ``boxes``; ``boxes`` drops unknown (None) boxes; ``knowledge`` is passed when given. ``target`` is what the task
+    asks about, ``{"affordance": ..., "shape": object class or None}`` (the highlighter makes its prompt of it);
+    a model reading it is not run without one. ``entry`` names the task in the error.
     """
     q: dict = {}
     if "text" in inputs:
@@ -83,6 +85,10 @@ def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | 
         q["task"] = task
     if "knowledge" in inputs and knowledge is not None:
         q["knowledge"] = knowledge
+    if "target" in inputs:
+        if not target or not target.get("affordance"):
+            raise MissingInput("needs the affordance asked about", input="target", entry=entry)
+        q["target"] = dict(target)
     return q
 
 
@@ -90,9 +96,9 @@ def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | 
 class GroundingModel(Protocol):
     """Maps an object's points and a query to per-point affordance scores.
 
-    ``inputs`` is the subset of {"text", "image", "boxes", "knowledge"} the model reads. ``predict`` takes the points
-    as stored, (N, 3), and returns (N,) float32 scores in [0, 1]; the model normalises internally. Outputs are
-    deterministic for a given ``seed`` (models with random sampling, e.g. farthest point sampling, seed it).
+    ``inputs`` is the subset of {"text", "image", "boxes", "knowledge", "target"} the model reads. ``predict`` takes
+    the points as stored, (N, 3), and returns (N,) float32 scores in [0, 1]; the model normalises internally. Outputs
+    are deterministic for a given ``seed`` (models with random sampling, e.g. farthest point sampling, seed it).
     """
 
     name: str

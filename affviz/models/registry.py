@@ -10,7 +10,7 @@ import importlib
 import inspect
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -19,9 +19,17 @@ from affviz.core.errors import AffvizError
 from affviz.models.base import GroundingModel
 
 _FACTORIES: dict[str, Callable[..., GroundingModel]] = {}
+# The command line's model options (``--text-encoder DIR``, ``--clip PATH``, ``--prompts FILE``): the factory keyword
+# each sets, and its help. ``open_model`` gives each only to the factories that name it.
+MODEL_OPTIONS = {
+    "text_encoder": "folder with RoBERTa's config.json and tokenizer files, for the reference ports (or set "
+                    "AFFVIZ_ROBERTA)",
+    "clip": "CLIP for the highlighter: a transformers CLIP folder or an OpenCLIP checkpoint file (or set AFFVIZ_CLIP)",
+    "prompts": "the highlighter's prompt templates: a JSON or CSV file whose rows replace or add to the paper's",
+}
 _BUILTIN_MODULES = ("affviz.models.default_text", "affviz.models.default_image", "affviz.models.pointrefer",
                     "affviz.models.iagnet", "affviz.models.great", "affviz.models.default_2d",
-                    "affviz.models.iagnet2d")
+                    "affviz.models.iagnet2d", "affviz.models.highlighter")
 
 
 class ModelError(AffvizError):
@@ -139,12 +147,13 @@ def _factory_takes(name: str, option: str) -> bool:
         return False
 
 
-def open_model(spec: str | ModelSpec, *, text_encoder: str | os.PathLike | None = None,
+def open_model(spec: str | ModelSpec, *, options: Mapping[str, object] | None = None,
                **kwargs) -> GroundingModel:
     """A model from a command-line spec (:class:`ModelSpec`): ``NAME``, ``NAME=CHECKPOINT``, ``module:factory`` or
-    a prediction folder. ``text_encoder`` (``--text-encoder``: the RoBERTa folder) goes to the factories that take
-    one (the PointRefer and GREAT ports) and is ignored by the others, so one option serves a mixed ``--model``
-    list. The model's ``name`` becomes its label in tables and panes (``ModelSpec.label``)."""
+    a prediction folder. ``options`` are the command line's model options (:data:`MODEL_OPTIONS`: ``--text-encoder``,
+    ``--clip``, ``--prompts``): each goes to the factories that name it and is ignored by the others, so one set of
+    options serves a mixed ``--model`` list. ``kwargs`` go to the factory as they are. The model's ``name`` becomes
+    its label in tables and panes (``ModelSpec.label``)."""
     from affviz.models.predictions import PredictionFolder
 
     parsed = spec if isinstance(spec, ModelSpec) else ModelSpec.parse(spec)
@@ -152,8 +161,9 @@ def open_model(spec: str | ModelSpec, *, text_encoder: str | os.PathLike | None 
         return PredictionFolder(parsed.predictions)
     if parsed.checkpoint is not None:
         kwargs["checkpoint"] = parsed.checkpoint
-    if text_encoder is not None and _factory_takes(parsed.name, "text_encoder"):
-        kwargs.setdefault("text_encoder", Path(text_encoder))
+    for option, value in (options or {}).items():
+        if value is not None and _factory_takes(parsed.name, option):
+            kwargs.setdefault(option, value)
     model = create_model(parsed.name, **kwargs)
     if parsed.checkpoint is not None:
         try:
