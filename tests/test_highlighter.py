@@ -62,14 +62,19 @@ def test_toy_scorer_on_a_box_side():
     assert iou(res.probabilities > 0.5, region) >= 0.8
 
 
+def assert_seeded(pts, region, cfg, seed):
+    """The same seed gives the same probabilities, the next seed others."""
+    a = highlight(pts, RegionScorer(region), cfg, seed=seed).probabilities
+    b = highlight(pts, RegionScorer(region), cfg, seed=seed).probabilities
+    c = highlight(pts, RegionScorer(region), cfg, seed=seed + 1).probabilities
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
 def test_seeded_and_stoppable():
     pts = sphere(400)
     region = pts[:, 1] > 0.5
     cfg = HighlightConfig(steps=4, size=32, width=16, depth=1, features=8, report_every=2)
-    a = highlight(pts, RegionScorer(region), cfg, seed=7).probabilities
-    b = highlight(pts, RegionScorer(region), cfg, seed=7).probabilities
-    c = highlight(pts, RegionScorer(region), cfg, seed=8).probabilities
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert_seeded(pts, region, cfg, 7)
     got = []
 
     def stop_at_two(p):
@@ -181,10 +186,7 @@ def test_lighting_runs_in_the_loop_seeded_and_the_toy_region_is_still_found():
     pts = sphere(600)
     region = pts[:, 1] > 0.5
     cfg = HighlightConfig(steps=4, size=32, width=16, depth=1, features=8, augs=2, augmentation="lighting")
-    a = highlight(pts, RegionScorer(region), cfg, seed=5).probabilities
-    b = highlight(pts, RegionScorer(region), cfg, seed=5).probabilities
-    c = highlight(pts, RegionScorer(region), cfg, seed=6).probabilities
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert_seeded(pts, region, cfg, 5)
     shapes = []
 
     def scorer(images):
