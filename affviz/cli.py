@@ -118,13 +118,61 @@ def _cmd_eval_2d(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval_settings(args: argparse.Namespace) -> int:
+    """``--settings``: every model on each setting of a PIAD / PIADv2 folder, one table in QueryMe's Table 1 layout;
+    a ``{setting}`` in a spec is replaced per setting, and a setting's models are opened only when it runs."""
+    from affviz.evaluation import (check_setting_specs, choose_settings, dataset_settings, evaluate_settings,
+                                   setting_label, setting_spec, write_csv)
+    from affviz.models.registry import open_model, unique_label
+
+    for option, given in (("--noise-sweep", args.noise_sweep is not None), ("--by", bool(args.by))):
+        if given:
+            raise AffvizError(f"--settings prints one table per dataset: it does not take {option}",
+                              fix=f"run {option} on one setting: PATH/Data/<setting> (or drop --settings)")
+    fmt, found = dataset_settings(args.path, format=args.format)
+    settings = choose_settings(found, _comma_list(args.settings), root=args.path)
+    check_setting_specs(args.model, settings)
+    labels: list[str] = []
+
+    def models_of(setting: str) -> dict:
+        models = {}
+        for i, spec in enumerate(args.model):
+            m = open_model(setting_spec(spec, setting), options=_model_options(args))
+            if i == len(labels):   # the rows are named once, on the first setting
+                labels.append(unique_label(setting_label(spec) or m.name, set(labels)))
+            models[labels[i]] = m
+        return models
+
+    table = evaluate_settings(args.path, models_of, settings=settings, split=args.split or "test", votes=args.votes,
+                              format=fmt)
+    if args.json != "-":
+        print(table.format(markdown=args.markdown))
+    if args.json:
+        _write_json(args.json, table.as_dict())
+    if args.csv:
+        write_csv(args.csv, table.records())
+        print(f"affviz: wrote {args.csv}", file=sys.stderr)
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.settings is not None and args.task != "grounding":
+        raise AffvizError(f"--settings evaluates 3D grounding on a PIAD / PIADv2 folder, not --task {args.task}",
+                          fix="drop --settings")
+    if args.settings is not None:
+        return _cmd_eval_settings(args)
+    if args.markdown:
+        raise AffvizError("--markdown prints the --settings table", fix="add --settings, or drop --markdown")
     if args.task == "2d":
         return _cmd_eval_2d(args)
-    from affviz.evaluation import (NOISE_RHOS, evaluate, format_tables, noise_sweep, protocol_seeds, table_records,
-                                   write_csv)
+    from affviz.evaluation import (NOISE_RHOS, evaluate, format_tables, has_placeholder, noise_sweep, protocol_seeds,
+                                   table_records, write_csv)
     from affviz.formats import open_dataset
 
+    for spec in args.model:
+        if has_placeholder(spec):
+            raise AffvizError(f"--model {spec}: {{setting}} stands for each setting of --settings",
+                              fix="add --settings (PIAD / PIADv2 folders), or write the file's own path")
     ds = open_dataset(args.path, format=args.format)
     by = [b for b in args.by.split(",") if b] if args.by else []
     for b in by:
@@ -216,6 +264,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from affviz.models.default_2d import main as train_default_2d_main
 
         return train_default_2d_main(rest[1:])
+    if rest[:1] == ["queryme"]:                                  # trains on (image, object) pairs
+        from affviz.models.queryme_training import main as train_queryme_main
+
+        return train_queryme_main(rest[1:])
     if rest[:1] == ["iagnet-2d"]:
         from affviz.models.iagnet2d import main as train_iagnet_2d_main
 
@@ -226,6 +278,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_build_demo(args: argparse.Namespace) -> int:
     from affviz.demo.build import build_demo
 
+    if args.add_depth is not None:     # only the depth beside each image of a built demo
+        from affviz.demo.build import add_depth
+
+        print(json.dumps(add_depth(args.add_depth), indent=2))
+        return 0
+    if args.source is None or args.out is None:
+        raise AffvizError("build-demo needs --source and --out (or --add-depth DEMO_FOLDER)",
+                          fix="affviz build-demo --source SRC --out static/demo")
     build_demo(args.source, args.out, images=False if args.no_images else None)
     return 0
 
@@ -333,8 +393,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="The official protocols: LASO averages 3 passes seeded 0, 1, 2; PIAD and "
                                    "PIADv2 make one pass seeded 42; other datasets one pass seeded 0.")
     e.add_argument("path", type=Path)
-    e.add_argument("--model", action="append", required=True, metavar="MODEL", help=MODEL_HELP)
-    e.add_argument("--split", default=None, help="evaluate one split (default: all tasks)")
+    e.add_argument("--model", action="append", required=True, metavar="MODEL",
+                   help=MODEL_HELP + "; NAME[key=value,...] gives the factory keywords (an ablation: "
+                                     "queryme[use_hoi=false]=ckpt.pt); with --settings, {setting} in it is each "
+                                     "setting in lower case (best_{setting}.pt -> best_unseen_obj.pt), {Setting} as "
+                                     "the folder spells it (IAG_{Setting}.pt -> IAG_Unseen.pt)")
+    e.add_argument("--settings", nargs="?", const="", default=None, metavar="SETTINGS",
+                   help="QueryMe's Table 1: every model on each setting of a PIAD / PIADv2 folder (Data/<setting>/), "
+                        "one table, a column group per setting (default: all it has — PIADv2 Seen,Unseen_obj,"
+                        "Unseen_aff, PIAD Seen,Unseen; or a comma list); --split defaults to test")
+    e.add_argument("--markdown", action="store_true",
+                   help="with --settings: print the table as Markdown, the best of each column in bold")
+    e.add_argument("--split", default=None, help="evaluate one split (default: all tasks; test with --settings)")
     e.add_argument("--by", default="", help="extra tables: class, affordance or class,affordance")
     e.add_argument("--votes", type=int, default=None, metavar="N",
                    help="average N passes seeded 0 … N-1 instead of the dataset's protocol")
@@ -411,7 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     hs.set_defaults(func=_cmd_highlight_search)
 
     t = sub.add_parser("train", add_help=False, help="train a default model (default-text, default-image, "
-                                                     "default-2d), IAG-Net 2D (iagnet-2d) or an actionability model "
+                                                     "default-2d), QueryMe (queryme), IAG-Net 2D (iagnet-2d) or an "
+                                                     "actionability model "
                                                      "(maal, where2act-critic); `affviz train NAME --help` lists its "
                                                      "options")
     t.add_argument("args", nargs=argparse.REMAINDER)
@@ -421,9 +492,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=_cmd_models)
 
     d = sub.add_parser("build-demo", help="rebuild the bundled demo dataset from the extracted asset package")
-    d.add_argument("--source", type=Path, required=True, help="where sweethome3d-furniture was extracted")
-    d.add_argument("--out", type=Path, required=True)
+    d.add_argument("--source", type=Path, help="where sweethome3d-furniture was extracted")
+    d.add_argument("--out", type=Path)
     d.add_argument("--no-images", action="store_true", help="skip rendering the interaction images (fast)")
+    d.add_argument("--add-depth", type=Path, metavar="DEMO_FOLDER",
+                   help="only write <image>.depth.npz (depth + camera) beside every image of this built demo")
     d.set_defaults(func=_cmd_build_demo)
 
     j = sub.add_parser("journal", help="a dataset's edit journal: every edit, with its status; set pending edits "

@@ -3,7 +3,8 @@
 The official protocols: LASO averages the predictions of 3 passes seeded 0, 1, 2 (its farthest point sampling starts
 at a random point); PIAD and PIADv2 make one pass seeded 42. ``--votes N`` averages passes seeded 0 … N-1 instead.
 QueryMe's robustness protocol (:func:`noise_sweep`) moves a fraction rho of each object's points by a fixed offset
-before inference and reports AUC as rho grows.
+before inference and reports AUC as rho grows. QueryMe's Table 1 (:func:`evaluate_settings`) evaluates every model on
+each setting of a PIAD / PIADv2 folder (Seen, Unseen_obj, Unseen_aff), a checkpoint per setting, in one table.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import csv
 import math
 import sys
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -353,3 +354,231 @@ def noise_sweep(ds: Dataset, models: Sequence, *, split: str | None, seeds: Sequ
                      points_of=lambda task, pts, rho=rho: perturb_points(pts, rho, offset, key=task.id))  # type: ignore[misc]  # mypy#15459
             for rho in rhos]
     return NoiseSweep(tuple(rhos), offset, results)
+
+
+# ------------------------------------------------------------------------------------------------- settings (Table 1)
+# A PIAD / PIADv2 folder holds one dataset per setting (``Data/<setting>/``): the same kind of task, other objects or
+# affordances held out of training. QueryMe's Table 1 (and GREAT's) puts them side by side: a row per model, a column
+# group per setting, each AUC, aIoU, SIM, MAE. Each setting is opened as its own dataset, with its own checkpoint per
+# model (``{setting}`` in a spec), and evaluated on its test split.
+SETTING_ORDER = {"piad": ("Seen", "Unseen"), "piadv2": ("Seen", "Unseen_obj", "Unseen_aff")}   # the papers' order
+SETTING_TITLES = {"Seen": "Seen", "Unseen": "Unseen", "Unseen_obj": "Unseen Object",
+                  "Unseen_aff": "Unseen Affordance"}
+BETTER = {"auc": "↑", "aiou": "↑", "sim": "↑", "mae": "↓"}   # MAE is an error: lower is better
+# ``{setting}`` in a --model spec is the setting in lower case (``best_unseen_obj.pt``, as GREAT names its files);
+# ``{Setting}`` as the dataset spells its folder (``IAG_Unseen.pt``, as IAG-Net's release does).
+PLACEHOLDERS = ("{setting}", "{Setting}")
+
+
+def dataset_settings(root: str | Path, *, format: str | None = None) -> tuple[str, tuple[str, ...]]:  # noqa: A002
+    """``(format, settings found on disk, in the papers' order)``: the setting folders (``Data/<setting>/`` with
+    list files) of a PIAD or PIADv2 folder. AffvizError naming the folder and its format for a dataset without
+    settings, or a setting folder given itself."""
+    from affviz.formats import detect_format, format_module
+    from affviz.formats.piad import find_setting_dir
+
+    root = Path(root)
+    fmt = format or detect_format(root)
+    if fmt not in SETTING_ORDER:
+        why = ("LASO's seen and unseen settings differ only in their train split: its test is one table"
+               if fmt == "laso" else "it has no settings")
+        raise AffvizError(f"is a {fmt} dataset and --settings evaluates the settings of a PIAD (Seen, Unseen) or "
+                          f"PIADv2 (Seen, Unseen_obj, Unseen_aff) folder: {why}", file=root,
+                          fix="drop --settings to evaluate its tasks as one table (e.g. --split test)")
+    module = format_module(fmt)
+    found = tuple(s for s in SETTING_ORDER[fmt] if find_setting_dir(root, (s,), module.POINT_LISTS) is not None)
+    if not found:
+        raise AffvizError(f"holds the lists of one {fmt} setting itself ({root.name}), not the settings' folders",
+                          file=root, fix=f"give the folder holding Data/ (Data/{', Data/'.join(SETTING_ORDER[fmt])})")
+    return fmt, found
+
+
+def choose_settings(found: Sequence[str], wanted: Sequence[str] | None, *, root: Path) -> tuple[str, ...]:
+    """The settings to evaluate: ``wanted`` (any case, in the order given) or, for None or empty, all ``found``."""
+    if not wanted:
+        return tuple(found)
+    chosen = []
+    for w in wanted:
+        match = [s for s in found if s.lower() == str(w).strip().lower()]
+        if not match:
+            raise AffvizError(f"has no setting {w!r}", file=root, fix=f"its settings: {', '.join(found)}")
+        if match[0] not in chosen:
+            chosen.append(match[0])
+    return tuple(chosen)
+
+
+def setting_spec(spec: str, setting: str) -> str:
+    """A ``--model`` spec for one setting: ``{setting}`` becomes the setting in lower case, ``{Setting}`` as the
+    dataset spells it (``great=ckpts/best_{setting}.pt`` -> ``great=ckpts/best_unseen_obj.pt``)."""
+    return str(spec).replace("{setting}", setting.lower()).replace("{Setting}", setting)
+
+
+def has_placeholder(spec: str) -> bool:
+    return any(p in str(spec) for p in PLACEHOLDERS)
+
+
+def setting_label(spec: str) -> str | None:
+    """The table row of a spec with a placeholder: its label with the placeholder kept (``great[best_{setting}]``);
+    None for a spec without one (its model's own name is the row)."""
+    from affviz.models.registry import ModelSpec
+
+    if not has_placeholder(spec):
+        return None
+    parsed = ModelSpec.parse(spec)          # the placeholder names no file: never a prediction folder here
+    if parsed.checkpoint is None and not parsed.keywords and ("/" in spec or "\\" in spec):
+        return spec                         # a prediction folder per setting: the path says which
+    return parsed.label
+
+
+def check_setting_specs(specs: Sequence[str], settings: Sequence[str]) -> None:
+    """Before anything runs: each placeholder spec's file exists for every setting (a missing ``best_unseen_aff.pt``
+    would otherwise stop the run after the other settings)."""
+    from affviz.models.registry import ModelSpec, parse_keywords
+
+    for spec in specs:
+        if not has_placeholder(spec):
+            continue
+        folder_per_setting = has_placeholder(parse_keywords(ModelSpec.split(spec)[0])[0])
+        for s in settings:
+            text = setting_spec(spec, s)
+            parsed = ModelSpec.parse(text)
+            if parsed.checkpoint is not None and not parsed.checkpoint.exists():
+                missing: Path = parsed.checkpoint
+            elif parsed.checkpoint is None and parsed.predictions is None and folder_per_setting:
+                missing = Path(parsed.name)     # the placeholder is in the path of a prediction folder
+            else:
+                continue
+            raise AffvizError(f"--model {spec}: no such {'file' if parsed.checkpoint else 'prediction folder'} for "
+                              f"setting {s} ({text})", file=missing,
+                              fix="{setting} is the setting in lower case (seen, unseen_obj ...), {Setting} as "
+                                  "the folder spells it (Seen, Unseen_obj ...)")
+
+
+@dataclass
+class SettingsTable:
+    """Every model on every setting (QueryMe's Table 1): ``results[model][setting]`` is an :class:`Evaluation`."""
+
+    root: Path
+    dataset_format: str
+    split: str
+    settings: tuple[str, ...]
+    results: dict[str, dict[str, Evaluation]]
+
+    def cell(self, model: str, setting: str, key: str) -> float:
+        """One figure as printed (AUC and aIoU x 100); NaN where the model scored no task of the setting."""
+        e = self.results.get(model, {}).get(setting)
+        if e is None or not e.rows:
+            return math.nan
+        return float(e.tables["overall"][key]) * PRINTED[key][1]
+
+    def records(self) -> list[dict]:
+        """A record per (model, setting): AUC and aIoU x 100, SIM, MAE, n tasks scored, skipped tasks."""
+        recs = []
+        for m, by_setting in self.results.items():
+            for s in self.settings:
+                e = by_setting.get(s)
+                recs.append({"model": m, "setting": s, "split": self.split,
+                             "seeds": " ".join(map(str, e.seeds)) if e is not None else "",
+                             **{name: self.cell(m, s, key) for name, key, _, _ in COLUMNS},
+                             "n": len(e.rows) if e is not None else 0,
+                             "skipped": len(e.skipped) if e is not None else 0})
+        return recs
+
+    def best(self) -> set[tuple[str, str, str]]:
+        """(model, setting, metric) of the best figure of each column, ties (at the printed precision) included;
+        a column with fewer than two figures has none."""
+        out = set()
+        for s in self.settings:
+            for _, key, _, digits in COLUMNS:
+                vals = {m: round(v, digits) for m in self.results if math.isfinite(v := self.cell(m, s, key))}
+                if len(vals) < 2:
+                    continue
+                top = (max if BETTER[key] == "↑" else min)(vals.values())
+                out |= {(m, s, key) for m, v in vals.items() if v == top}
+        return out
+
+    def format(self, *, markdown: bool = False) -> str:
+        """The paper's layout: a row per model, a column group per setting (AUC ↑, aIoU ↑, SIM ↑, MAE ↓). The best
+        figure of each column is starred (``**bold**`` with ``markdown``)."""
+        best = self.best()
+        evs = [e for by in self.results.values() for e in by.values()]
+        head = f"{self.format_name} settings · " + (_protocol_line(evs) if evs else f"split {self.split}")
+        mark = "**bold**" if markdown else "*"
+
+        def fig(m: str, s: str, key: str, digits: int) -> str:
+            v = self.cell(m, s, key)
+            text = f"{v:.{digits}f}" if math.isfinite(v) else "nan"
+            if markdown:
+                return f"**{text}**" if (m, s, key) in best else text
+            return text + ("*" if (m, s, key) in best else " ")   # the space keeps the decimals aligned
+
+        metric_heads = [f"{name} {BETTER[key]}" for name, key, _, _ in COLUMNS]
+        rows = [[m, *(fig(m, s, key, d) for s in self.settings for _, key, _, d in COLUMNS)] for m in self.results]
+        if markdown:
+            header = ["model", *(f"{SETTING_TITLES.get(s, s)} {h}" for s in self.settings for h in metric_heads)]
+            lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1),
+                     *("| " + " | ".join(r) + " |" for r in rows)]
+        else:
+            header = ["model", *((h + " ") for _ in self.settings for h in metric_heads)]
+            table = _render(header, rows)
+            widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+            groups, at = [" " * widths[0]], 1
+            for s in self.settings:   # each setting's title over its four columns
+                span = sum(widths[at:at + len(COLUMNS)]) + 2 * (len(COLUMNS) - 1)
+                groups.append(SETTING_TITLES.get(s, s).center(span))
+                at += len(COLUMNS)
+            lines = [line.rstrip() for line in ["  ".join(groups), *table]]
+        notes = [f"{m} on {s}: skipped {len(e.skipped)} tasks, e.g. {e.skipped[0]['task']}: {e.skipped[0]['reason']}"
+                 for m, by in self.results.items() for s, e in by.items() if e.skipped]
+        tail = [f"best of each column: {mark}"] if best else []
+        return "\n".join([head, *lines, *tail, *([""] + notes if notes else [])])
+
+    @property
+    def format_name(self) -> str:
+        return {"piad": "PIAD", "piadv2": "PIADv2"}.get(self.dataset_format, self.dataset_format)
+
+    def as_dict(self) -> dict:
+        """The records, and every evaluation (its per-task rows, raw fractions) by setting and row."""
+        return {"dataset": str(self.root), "format": self.dataset_format, "split": self.split,
+                "settings": list(self.settings), "records": self.records(),
+                "evaluations": {s: {m: by[s].as_dict() for m, by in self.results.items() if s in by}
+                                for s in self.settings}}
+
+
+ModelsOf = Callable[[str], Mapping[str, object]]
+
+
+def evaluate_settings(root: str | Path, models_by_setting: Mapping[str, Mapping[str, object]] | ModelsOf, *,
+                      settings: Sequence[str] | None = None, split: str = "test", votes: int | None = None,
+                      format: str | None = None, progress: bool = True) -> SettingsTable:  # noqa: A002
+    """Every model on each setting of the PIAD / PIADv2 folder ``root``, on ``split`` with the official seeds.
+
+    ``models_by_setting``: setting -> {row label: model}, as a mapping or as a function called once per setting just
+    before it runs (so a setting's checkpoints are loaded only then, and let go after). ``settings``: which (any case;
+    default the mapping's keys, or every setting on disk). AffvizError for a dataset without settings, a setting it
+    has not, or a setting without ``split``.
+    """
+    root = Path(root)
+    fmt, found = dataset_settings(root, format=format)
+    if settings is None and isinstance(models_by_setting, Mapping):
+        settings = list(models_by_setting)
+    chosen = choose_settings(found, settings, root=root)
+    models_of: ModelsOf
+    if isinstance(models_by_setting, Mapping):
+        by_lower = {k.lower(): v for k, v in models_by_setting.items()}
+        models_of = lambda s: by_lower.get(s.lower(), {})  # noqa: E731
+    else:
+        models_of = models_by_setting
+    from affviz.formats import open_dataset
+
+    results: dict[str, dict[str, Evaluation]] = {}
+    for s in chosen:
+        ds = open_dataset(root, format=fmt, setting=s)
+        if split not in ds.splits:
+            raise AffvizError(f"setting {s} has no {split!r} split", file=root,
+                              fix=f"its splits: {', '.join(ds.splits)}; choose one with --split")
+        seeds = protocol_seeds(ds.format, votes=votes)
+        for label, model in models_of(s).items():
+            results.setdefault(label, {})[s] = evaluate(ds, model, split=split, seeds=seeds, progress=progress,
+                                                        desc=f"{label} on {s}/{split}")
+    return SettingsTable(root, fmt, split, chosen, results)

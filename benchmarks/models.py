@@ -1,10 +1,12 @@
 """The default models: load time, question -> heatmap and image -> heatmap latency on one 2048-point object.
 
-Targets (the issue): question -> heatmap p50 <= 60 ms including the text encoder, image -> heatmap p50 <= 100 ms
-including the image encoder, model load <= 3 s. "new" queries are strings / images never seen before (the encoders
-run every time); "cached" ones repeat the query (the encoders' per-query caches answer). Load time is measured in a
-fresh process each time (``python -c``: import affviz.models + create_model, torch already imported; the torch import
-itself, ~1 s, is shown separately). Threads: torch's default unless ``AFFVIZ_BENCH_THREADS`` is set.
+Targets (the issues): question -> heatmap p50 <= 60 ms including the text encoder, image -> heatmap p50 <= 100 ms
+including the image encoder, model load <= 3 s; ``queryme`` <= 150 ms per 2048-point sample with cached text
+features, measured at the paper's size (RoBERTa-base text encoders built from a config, random weights: the time
+does not depend on them) and with the shipped demo weights. "new" queries are strings / images never seen before
+(the encoders run every time); "cached" ones repeat the query (the encoders' per-query caches answer). Load time is
+measured in a fresh process each time (``python -c``: import affviz.models + create_model, torch already imported;
+the torch import itself, ~1 s, is shown separately). Threads: torch's default unless ``AFFVIZ_BENCH_THREADS`` is set.
 """
 from __future__ import annotations
 
@@ -115,6 +117,7 @@ def models(*, quick: bool = False) -> list[Result]:
                               timed(lambda: image_model.predict(pts, image=image, boxes=boxes),
                                     repeat=repeat, warmup=warmup),
                               extra=dict(extra, what="the same image again (features cached)")))
+        results += _queryme(pts, repeat=repeat, warmup=warmup, extra=extra)
     finally:
         torch.set_num_threads(old)
     n_load = 3 if quick else 5
@@ -123,4 +126,51 @@ def models(*, quick: bool = False) -> list[Result]:
         results.append(Result(f"{name} load", "ms", load, target="<= 3000 ms",
                               extra={"what": "create_model in a fresh process, torch already imported",
                                      "torch_import_ms_median": float(np.median(imp))}))
+    return results
+
+
+def _queryme_query():
+    """The demo's first test task with an image: (image, its file, its knowledge) — the stored depth lifts it."""
+    from affviz.evaluation import load_image
+    from affviz.formats import open_dataset
+    from affviz.paths import DEMO_DATASET
+
+    ds = open_dataset(DEMO_DATASET)
+    t = next(t for t in ds.tasks("test") if t.image is not None and t.knowledge)
+    assert t.image is not None
+    return load_image(t.image), t.image.path, t.knowledge
+
+
+def _queryme(pts: np.ndarray, *, repeat: int, warmup: int, extra: dict) -> list[Result]:
+    """QueryMe at the paper's size (RoBERTa-base encoders from a config) and the demo weights, text cached."""
+    import tempfile
+
+    import torch
+
+    from affviz.benchmarks.fixtures import write_roberta_folder
+    from affviz.models.queryme import QueryMe, QueryMeConfig
+    from affviz.models.queryme_model import KnowledgeText, QueryMeModel
+    from affviz.models.registry import create_model
+
+    image, path, knowledge = _queryme_query()
+    results = []
+    with tempfile.TemporaryDirectory() as tmp, torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        text = KnowledgeText("roberta", folder=write_roberta_folder(tmp))
+        paper = QueryMeModel(QueryMe(QueryMeConfig(text_dim=text.dim)), text, name="queryme[paper size]")
+    models: list = [paper]
+    try:
+        models.append(create_model("queryme"))
+    except Exception as exc:  # noqa: BLE001 - the demo weights may not be built yet; say so in the report
+        print(f"bench: queryme's demo weights are not there ({exc}); timing the paper-size network only")
+    for model in models:
+        model.predict(pts, image=image, image_path=path, knowledge=knowledge)   # text features and the lifted cloud
+        cfg = model.config
+        results.append(Result(f"{model.name} cached text", "ms",
+                              timed(lambda m=model: m.predict(pts, image=image, image_path=path, knowledge=knowledge),
+                                    repeat=repeat, warmup=warmup),
+                              target="p50 <= 150 ms",
+                              extra=dict(extra, what="image (lifted cloud cached) + knowledge (text features cached) "
+                                         "-> heatmap", d=cfg.d, text_dim=cfg.text_dim, queries=cfg.n_queries,
+                                         layers=cfg.n_layers, object_width=cfg.object_width)))
     return results

@@ -118,6 +118,25 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_highlighter.py::test_toy_scorer_highlights_the_known_region",  # 8 s
     "tests/test_highlight_panel.py",  # 10-13 s (a real App and viser server per test)
     "tests/test_clip_loader.py::test_a_tiny_random_clip_folder_loads_frozen_with_its_own_input_size",  # 6 s (fixture)
+    "tests/test_eval_settings.py::test_the_table_is_evaluate_run_on_each_setting",  # 3 s (9 PIADv2 evaluations)
+    "tests/test_eval_settings.py::test_piad_has_seen_and_unseen_and_a_mapping_names_the_settings",  # 2.5 s (fixture)
+    "tests/test_eval_settings.py::test_noise_sweep_runs_several_models_with_image_and_knowledge",  # 2.5 s (the plot)
+    # lifting: 8 demo re-renders; a tiny DPT (the transformers import, 9-20 s, lands on whichever runs first)
+    "tests/test_lifting.py::test_a_demo_image_lifted_with_its_depth_puts_the_object_pixels_on_its_surface",  # 6 s
+    "tests/test_lifting.py::test_a_depth_model_from_a_local_folder_lifts_an_image",  # 12 s (fixture)
+    "tests/test_lifting.py::test_a_bad_depth_model_folder_says_what_is_missing",  # 10 s alone (fixture)
+    "tests/test_lifting.py::test_add_depth_rewrites_the_shipped_files_and_refuses_an_image_it_cannot_reproduce",  # 2 s
+    "tests/test_queryme.py::test_a_few_training_steps_lower_the_loss",  # 2 s CPU (5 steps of a tiny QueryMe)
+    # queryme on a subset of the demo: each training run lifts its 96 images and encodes its knowledge text
+    "tests/test_queryme_model.py::test_a_trained_checkpoint_answers_a_task_through_the_registry",  # 10 s (fixture)
+    "tests/test_queryme_model.py::test_an_interrupted_training_run_resumes_to_the_same_weights",  # 30 s (3 runs)
+    "tests/test_queryme_model.py::test_train_eval_and_the_noise_sweep_on_the_command_line",  # 15 s
+    "tests/test_queryme_model.py::test_piadv2_trains_with_a_depth_model_or_as_the_2d_image_ablation",  # 40 s
+    # the 3D interaction: the first page test builds the PIAD fixture and starts the App (5 s wall)
+    "tests/test_hoi_view.py::test_the_pane_is_beside_the_object_at_its_size_with_the_models_anchors",
+    # queryme in the page: every test needs the module's checkpoint (13 s wall: a 1-epoch training run), the rest
+    # start an App with the model (1-3 s wall each)
+    "tests/test_queryme_page.py",
 })
 
 

@@ -26,6 +26,7 @@ LAYER = {
     "parts_panel": 7,                                # the tab's Parts folder (articulated samples)
     "actions_panel": 7,                              # the tab's Actions folder (actionability, proposals, Try it)
     "highlight_panel": 7,                            # the tab's Highlighter folder (a progressive model's live run)
+    "hoi_view": 7,                                   # Ask → the lifted 3D interaction's pane (QueryMe's anchors)
     "edit_tools": 6, "edit_saving": 6,               # the edit panel's parts
     "tables": 6,                                     # the dataset metrics, computed (the metrics panel draws them)
     "edit_host": 5,                                  # the edit panel's door to its tab (protocols)

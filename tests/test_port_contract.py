@@ -72,7 +72,10 @@ BUILDERS = {
     "iagnet": _iagnet,
     "great": _great,
     "highlighter": _highlighter,
+    "queryme": lambda roberta: create_model("queryme"),
 }
+# an interaction image with its depth stored beside it, for the models that lift it (``image_path``)
+DEPTH_IMAGE = Path(__file__).parents[1] / "static" / "demo" / "images" / "mug_katorlegaz_coffee-mug_grasp_0.jpg"
 
 # registered models whose scores do not depend on the seed (they sample nothing); none of the built-ins
 SEED_FREE: set[str] = set()
@@ -107,6 +110,10 @@ def _query(model, n):
         query["text"] = QUESTION
     if "image" in model.inputs:
         query["image"] = np.random.default_rng(1).integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    if "image_path" in model.inputs:
+        from affviz.core.images import read_image
+
+        query["image"], query["image_path"] = read_image(DEPTH_IMAGE), DEPTH_IMAGE
     if "boxes" in model.inputs:
         query["boxes"] = dict(BOXES)
     if "knowledge" in model.inputs:

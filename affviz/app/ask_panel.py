@@ -112,6 +112,9 @@ class AskHost(PanelHost, Protocol):
     def app(self) -> App:
         """The server's shared state: the models, the dataset's tasks and images, what the page may load."""
 
+    def image_shown(self) -> None:
+        """The interaction image changed (a pick, an upload, a new sample's first): what shows it follows."""
+
 
 class AskPanel:
     """The Ask folder of one tab and the answers for the shown sample. Created by the tab (its host) where the folder
@@ -124,6 +127,7 @@ class AskPanel:
         self.reasons: dict[str, str] = {}   # model name → why its pane has no answer (shown as the caption)
         self.image: np.ndarray | None = None
         self.image_info: InteractionImage | None = None
+        self.uploaded = False   # the shown image came from the visitor's upload (see image_file)
         self._image_list: list[InteractionImage] = []
         self._thumbs: dict[int, np.ndarray] = {}   # id(answer) → the picture it answered, small
         self._picture_captions: dict[tuple[int, int], tuple[np.ndarray, str]] = {}   # an image's 2D metrics line
@@ -133,7 +137,8 @@ class AskPanel:
 
     def _build_gui(self) -> None:
         gui, g = self.host.client.gui, self.host.guarded
-        with gui.add_folder("Ask"):
+        self.folder = gui.add_folder("Ask")   # (the tab puts the 3D interaction's toggle in it, under the image)
+        with self.folder:
             self.question = gui.add_text("Question", "", hint="Enter grounds it")
             self.ground_btn = gui.add_button("Ground", icon=viser.Icon.SEND)
             gui.add_html(ENTER_GROUNDS)
@@ -209,28 +214,39 @@ class AskPanel:
             self._load_image(self._image_list[labels.index(self.images.value)])
             self.ground(kinds={"image"})
 
+    @property
+    def image_file(self) -> Path | None:
+        """The shown image's file in the dataset — what a model may read beside it (QueryMe: its stored depth) —
+        or None for an upload, whose name is the visitor's and must never reach the server's disk."""
+        info = self.image_info
+        return None if info is None or self.uploaded else info.path
+
     def _load_image(self, info: InteractionImage | None) -> None:
-        self.image_info, self.image = info, None
-        if info is None:
-            self.image_view.image = np.full((8, 8, 3), 240, np.uint8)
-            return
+        self.image_info, self.image, self.uploaded = info, None, False
         try:
-            self.image = read_image(info.path)   # pixel count checked before decoding
-        except AffvizError as exc:
-            self.host.notify("Cannot read the image", str(exc), error=True)
-            return
-        self.image_view.image = draw_boxes(self.image, info.subject_box, info.object_box)
+            if info is None:
+                self.image_view.image = np.full((8, 8, 3), 240, np.uint8)
+                return
+            try:
+                self.image = read_image(info.path)   # pixel count checked before decoding
+            except AffvizError as exc:
+                self.host.notify("Cannot read the image", str(exc), error=True)
+                return
+            self.image_view.image = draw_boxes(self.image, info.subject_box, info.object_box)
+        finally:
+            self.host.image_shown()
 
     def on_upload(self) -> None:
         """Runs on viser's callback threads (Upload image)."""
         f = self.upload.value
         # Bytes bounded (also while it arrives: limit_uploads), pixels checked before decoding, few decodes at once.
         arr = read_image(f.content, name=f.name, max_bytes=MAX_UPLOAD)
-        self.image = arr
+        self.image, self.uploaded = arr, True
         self.image_info = InteractionImage(path=Path(f.name), affordance=self.host.affordance)
         self.image_view.image = draw_boxes(arr, None, None)
         self.images.options = (UPLOADED, *[o for o in self.images.options if o != UPLOADED])
         self.images.value = UPLOADED   # (programmatic: on_pick_image ignores it)
+        self.host.image_shown()
         self.ground(kinds={"image"})
 
     # --- the models ----------------------------------------------------------------------------------------
@@ -346,6 +362,7 @@ class AskPanel:
                     continue
                 queries[name] = build_query(reads, task=task.id if task is not None else None, text=text,
                                             image=image, boxes=boxes,
+                                            image_path=self.image_file,
                                             knowledge=task.knowledge if task is not None else None)
             except MissingInput as exc:
                 unasked += [name] if exc.input == "text" else []
@@ -376,7 +393,8 @@ class AskPanel:
                 except AffvizError as exc:   # this model's failure is its pane's caption; the others still answer
                     if ticket.current and host.sample is sample:
                         self.answers.pop(name, None)
-                        self.reasons[name] = f"⚠ {self.app.public(exc.problem)}"   # (the file is in the log)
+                        where = f"{exc.file}: " if exc.file else ""   # public() shows a dataset path by name
+                        self.reasons[name] = f"⚠ {self.app.public(where + exc.problem)}"
                         print(f"affviz: {name} cannot answer: {self.app.public(exc)}", file=sys.stderr)
                         host.redraw()
                         self.show_answers()

@@ -68,6 +68,8 @@ class View:
     image: np.ndarray | None = None    # the interaction image it answered, shown in the pane
     legend: tuple = ()                 # argmax: ((name, rgb), ...)
     scale: str = ""                    # the colour bar's kind when it is not ``kind``'s (a tinted selection: scores)
+    draws_object: bool = True          # False: the pane's frame is left empty for another part to draw in (the
+    #                                    lifted 3D interaction, affviz.app.hoi_view); it is never picked or marked
 
 
 def pane_key(name: str) -> str:
@@ -365,10 +367,17 @@ class Panes:
             h["cell"] = scene.add_frame(base, show_axes=False, position=place.get("position", (0.0, 0.0, 0.0)),
                                         wxyz=place.get("wxyz", (1.0, 0.0, 0.0, 0.0)))
             h["object"] = scene.add_frame(f"{base}/object", show_axes=False, wxyz=place.get("object", (1, 0, 0, 0)))
-        colors = self.colors_of(view, style)
+        if not view.draws_object:   # an empty frame: what is drawn in it is another part's
+            for name in ("points", "mesh", "surface", "marker"):
+                if name in h:
+                    h.pop(name).remove()
+            self._drawn_version.pop(key, None)
+        colors = self.colors_of(view, style) if view.draws_object else None
         size = self._tile * 1.04 if self._photo is not None else style.point_size   # pixels: tiled, no gaps
         fresh = self._drawn_version.get(key) != self._sample_version or "points" not in h
-        if fresh:
+        if colors is None:   # (nothing of the object to draw)
+            pass
+        elif fresh:
             for name in ("points", "mesh", "surface", "marker"):
                 if name in h:
                     h.pop(name).remove()
@@ -385,7 +394,7 @@ class Panes:
             h["points"].point_size = size
             if "mesh" in h:
                 h["mesh"].visible = style.show_mesh and not style.hide_far_side
-        if style.hide_far_side and "surface" not in h and self._photo is None:
+        if style.hide_far_side and "surface" not in h and self._photo is None and view.draws_object:
             if self._surface is None:
                 assert self._points is not None  # a sample is shown
                 self._surface = surface(self._points, self._mesh)
@@ -591,6 +600,10 @@ class Panes:
                     for key, c in zip(self._order, g.cells)}
 
     # --- the camera ---------------------------------------------------------------------------------------
+    def world_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(up, front): the dataset's up and the way its objects face (towards the default view), unit vectors."""
+        return self._up_vector(), self._front_vector()
+
     def _up_vector(self) -> np.ndarray:
         return np.eye(3)[self._axis] * (-1.0 if self.up.startswith("-") else 1.0)
 
@@ -664,6 +677,8 @@ class Panes:
                 return None
             best = None
             for key in self._order:
+                if not self._views.get(key, View(key, "")).draws_object:   # no object there to pick
+                    continue
                 pos, wxyz = self.object_pose(key)
                 r = _q(wxyz).as_matrix()
                 o = r.T @ (np.asarray(origin, dtype=np.float64) - pos)
@@ -686,7 +701,8 @@ class Panes:
         for key, h in self._handles.items():
             if "marker" in h:
                 h.pop("marker").remove()
-            if index is not None and self._points is not None:
+            if index is not None and self._points is not None and \
+                    self._views.get(key, View(key, "")).draws_object:
                 h["marker"] = self.client.scene.add_label(
                     f"/panes/{key}/object/marker", "✚", anchor="center-center", font_size_mode="screen",
                     font_screen_scale=1.4, position=self._points[index].astype(np.float64))

@@ -183,6 +183,29 @@ class ModelSlot:
         except (TypeError, ValueError) as exc:
             raise AffvizError(f"bad {self.name} parameters: {exc}") from exc
 
+    @property
+    def offers_interaction(self) -> bool:
+        """Whether the model shows the 3D interaction it reads: ``interaction(*, image, image_path, seed) -> (cloud
+        (N', 6) xyz + rgb, anchor indices (M,) or None)`` (QueryMe: the lifted image and the anchors its Adaptive
+        Spatial Attention selects). False until it has loaded."""
+        return callable(getattr(self._model, "interaction", None))
+
+    def interaction(self, image: np.ndarray, *, image_path: Path | None, seed: int = 0) -> tuple[Any, Any]:
+        """The model's lifted interaction cloud and selected anchors for ``image`` (``offers_interaction``), as it
+        returns them (the caller checks them); one call of the model at a time, as :meth:`predict`."""
+        self._loaded.wait()
+        if self._model is None:
+            raise AffvizError(f"model {self.name!r} is not available: {self._error}")
+        if not self.offers_interaction:
+            raise AffvizError(f"{self.name} does not show the 3D interaction it reads")
+        with self._lock:
+            try:
+                return self._model.interaction(image=image, image_path=image_path, seed=seed)  # type: ignore[attr-defined]
+            except AffvizError:
+                raise
+            except Exception as exc:
+                raise AffvizError(f"model {self.name!r} failed: {type(exc).__name__}: {exc}") from exc
+
     def predict_picture(self, sample: Sample, question: str) -> np.ndarray:
         """A 2D model's per-pixel scores (H*W,) for ``question`` on the picture ``sample`` (``grounds_pictures``)."""
         self._loaded.wait()

@@ -4,6 +4,8 @@ The tab is the host of its parts, each of which knows it only through a narrow d
 callbacks, in the manner of the nerfstudio viewer's ``ControlPanel``):
 
 - :class:`~affviz.app.ask_panel.AskPanel` (the Ask folder: questions, images, models, their answers; ``AskHost``);
+- :class:`~affviz.app.hoi_view.HoiView` (Ask → "Show the 3D interaction": the lifted interaction image in a pane
+  beside the object's, with a model's anchors; ``HoiHost``);
 - :class:`~affviz.app.highlight_panel.HighlightPanel` (the Highlighter folder: a progressive model's live run, Stop,
   Save as prediction; ``HighlightHost``);
 - :class:`~affviz.app.metrics_panel.MetricsPanel` (the dataset metrics in the Metrics folder; ``MetricsHost``);
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -27,6 +30,7 @@ from affviz.app.ask_panel import NO_METRICS, Answer, AskPanel
 from affviz.app.executor import TabExecutor
 from affviz.app.export import ExportPanel
 from affviz.app.highlight_panel import HighlightPanel
+from affviz.app.hoi_view import HoiView
 from affviz.app.metrics_panel import MetricsPanel
 from affviz.app.panes import Panes, Style, View
 from affviz.app.parts_panel import PartsPanel
@@ -155,6 +159,9 @@ class Tab:
             gui.add_command(label, hotkey=key, modifier=mod).on_trigger(g(lambda _, fn=fn: fn()))
 
         self.ask = AskPanel(self)   # the Ask folder (its door to the tab: the AskHost block below)
+        # Ask → "Show the 3D interaction", under the interaction image (its door: the HoiHost block below)
+        self.hoi = HoiView(self, folder=self.ask.folder,
+                           order=(self.ask.upload.order + self.ask.models_folder.order) / 2)
         # the Highlighter folder (shown while a progressive model is loaded; its door: the HighlightHost block)
         self.highlighter = HighlightPanel(self)
         self.ask.question.on_update(g(lambda _: self.highlighter.refresh_prompt()))   # the "question" prompt
@@ -477,7 +484,10 @@ class Tab:
                            threshold=self.threshold, point_size=self.point_size,
                            show_mesh=self.mesh_on.value, hide_far_side=self.far_side.value)
         self.bar.image = cm.colorbar(self.style.colormap)
-        self.panes.show(self.views(), self.style)
+        views = self.views()
+        views[1:1] = self.hoi.views()   # the lifted interaction beside the ground truth (drawn only, not exported)
+        self.panes.show(views, self.style)
+        self.hoi.draw()
         if self._readout_at is not None:
             self._show_readout(self._readout_at)
         gt = self.gt()
@@ -692,6 +702,27 @@ class Tab:
         self.ask.models_changed()
         if not self.executor.stopping:
             self.executor.submit(self.highlighter.models_changed)
+
+    # --- HoiHost: the 3D interaction's door (affviz.app.hoi_view); client, app, executor, sample, active_models,
+    # pane_node, guarded, notify and redraw are above or below.
+    def interaction_image(self) -> tuple[np.ndarray | None, Path | None]:
+        """Ask → the interaction image (H, W, 3) and its file in the dataset (None for an upload)."""
+        image, info = self.ask.image, self.ask.image_info
+        if image is None or info is None:
+            return None, None
+        return image, self.ask.image_file
+
+    def pane_frame(self, key: str) -> viser.FrameHandle | None:
+        return self.panes.pane_handles(key).get("object")
+
+    def world_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.panes.world_axes()
+
+    def image_shown(self) -> None:
+        """AskHost: the interaction image changed; the 3D interaction follows."""
+        hoi = getattr(self, "hoi", None)   # (built after the Ask folder)
+        if hoi is not None:
+            hoi.image_shown()
 
     # --- AskHost, MetricsHost, ExportHost: the other parts' doors (ask_panel, metrics_panel, export) ----------
     # client, app, executor, sample, affordance, dataset, guarded, notify, redraw, views, colors_of and show_group

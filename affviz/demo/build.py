@@ -8,8 +8,12 @@
 For every model of the selection (:mod:`affviz.demo.specs`): read its OBJ out of the ``.sh3f`` catalogue, keep
 the wanted triangles, scale it to the catalogue's real size (metres, z up), name the parts of 2048 surface points
 and turn them into soft affordance labels (:mod:`affviz.demo.labels`), decimate the mesh for display, and write
-it all in the native affviz format, with LASO-style questions, interaction images (when
-``affviz.demo.render`` is there), instance splits and ``ATTRIBUTION.md``.
+it all in the native affviz format, with LASO-style questions, PIADv2-style knowledge texts
+(:mod:`affviz.demo.knowledge`), interaction images (when ``affviz.demo.render`` is there), instance splits and
+``ATTRIBUTION.md``.
+
+Each interaction image gets its depth and camera beside it (``<image>.depth.npz``, :mod:`affviz.models.lifting`);
+``--add-depth DEMO`` writes only those for an already built demo, from its own files (see :func:`add_depth`).
 
 Deterministic: every random draw is seeded by the sample id, everything is written in a fixed order, and no file
 holds a timestamp (zip members are dated 1980-01-01), so two builds from the same package are byte-identical.
@@ -38,6 +42,7 @@ from affviz.core.surface import sample_surface
 from affviz.core.errors import AffvizError, FormatError
 from affviz.formats.ply import ply_bytes
 from affviz.demo import labels as lab
+from affviz.demo.knowledge import write_knowledge_csv
 from affviz.demo.questions import NUM_QUESTIONS, questions
 from affviz.demo.sh3d import (CATALOGUE_HOLDERS, LICENCE_URLS, PACKAGE_URL, CatalogueFiles, CatalogueModel,
                               ObjModel, find_catalogues, read_catalogue, read_obj, recentre, to_metres_z_up)
@@ -241,20 +246,51 @@ def _renderer():
     return render_interaction
 
 
+def _image_seed(instance: str, affordance: str, view: int) -> int:
+    return _seed(instance, affordance, str(view)) % (2 ** 31)
+
+
+def _jpeg_bytes(image) -> bytes:
+    buf = io.BytesIO()
+    image.convert("RGB").save(buf, format="JPEG", quality=JPEG_QUALITY, optimize=False, progressive=False,
+                              subsampling=2)
+    return buf.getvalue()
+
+
+def _depth_bytes(depth: dict) -> bytes:
+    """The ``<image>.depth.npz`` of a render's depth (:mod:`affviz.models.lifting`)."""
+    from affviz.models.lifting import DepthMap, depth_file_bytes
+
+    return depth_file_bytes(DepthMap(depth["depth"], depth["K"], depth["cam_to_world"]))
+
+
+def _takes_depth(render) -> bool:
+    import inspect
+
+    try:
+        return "with_depth" in inspect.signature(render).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def _write_images(out: Path, objects: list[DemoObject], render, *, enabled: bool) -> list[dict]:
-    """~3 views per (instance, labelled affordance); listed with their instance so tasks can pick another one."""
+    """~3 views per (instance, labelled affordance); listed with their instance so tasks can pick another one.
+    With a renderer that gives depth, each image's depth and camera go beside it (``<image>.depth.npz``)."""
     jobs = [(o, aff, view) for o in objects for aff in o.labels for view in range(VIEWS_PER_IMAGE_SET)]
     entries = []
     (out / "images").mkdir()
+    depth_too = _takes_depth(render)
     for o, aff, view in _progress(jobs, enabled=enabled, desc="interaction images"):
         contact = o.points[o.labels[aff] >= 0.5].astype(np.float64)
         vertices = o.vertices.astype(np.float32).astype(np.float64)  # as stored in meshes/<id>.ply
-        image, subject_box, object_box = render(vertices, np.asarray(o.faces, np.int64),
-                                                contact, aff, view=view, size=IMAGE_SIZE,
-                                                seed=_seed(o.spec.id, aff, str(view)) % (2 ** 31))
+        extra = {"with_depth": True} if depth_too else {}
+        image, subject_box, object_box, *depth = render(vertices, np.asarray(o.faces, np.int64),
+                                                        contact, aff, view=view, size=IMAGE_SIZE,
+                                                        seed=_image_seed(o.spec.id, aff, view), **extra)
         rel = f"images/{o.spec.id}_{aff}_{view}.jpg"
-        image.convert("RGB").save(out / rel, format="JPEG", quality=JPEG_QUALITY, optimize=False,
-                                  progressive=False, subsampling=2)
+        (out / rel).write_bytes(_jpeg_bytes(image))
+        if depth:
+            (out / f"{rel}.depth.npz").write_bytes(_depth_bytes(depth[0]))
         entries.append({"path": rel, "class": o.spec.cls, "affordance": aff, "instance": o.spec.id, "view": view,
                         "subject_box": [round(float(x), 1) for x in subject_box],
                         "object_box": [round(float(x), 1) for x in object_box]})
@@ -390,6 +426,7 @@ def build_demo(source: Path, out: Path, *, progress: bool = True, selection: Seq
         w.writerow(["Object", "Affordance", *(f"Question{i}" for i in range(NUM_QUESTIONS))])
         for cls, aff in pairs:
             w.writerow([cls, aff, *questions(cls, aff)])
+    write_knowledge_csv(stage / "knowledge.csv", pairs)   # the image models' hk/ok texts, per pair
 
     image_entries: list[dict] = []
     if render is not None:
@@ -411,6 +448,7 @@ def build_demo(source: Path, out: Path, *, progress: bool = True, selection: Seq
                      "points": f"points/{o.spec.id}.npy", "mesh": f"meshes/{o.spec.id}.ply",
                      "labels": f"labels/{o.spec.id}.npz", "meta": _sample_meta(o)} for o in objects],
         "questions": "questions.csv",
+        "knowledge": "knowledge.csv",
         "images": image_entries,
     }
     (stage / "affviz.json").write_text(json.dumps(manifest, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
@@ -435,16 +473,76 @@ def build_demo(source: Path, out: Path, *, progress: bool = True, selection: Seq
     }
 
 
+def add_depth(demo: Path, *, progress: bool = True) -> dict:
+    """Write ``<image>.depth.npz`` (depth + camera, :mod:`affviz.models.lifting`) beside every interaction image of
+    an already built demo, re-rendering each image from the demo's own files (meshes, points, labels: the same
+    inputs the build used; the asset package is not needed). Each re-render must give the stored JPEG byte for
+    byte, else the depth would not be the picture's and a :class:`FormatError` names the image (nothing of it is
+    written). Existing depth files are replaced (atomically). Returns counts, bytes and seconds."""
+    from affviz.demo.build2d import load_sample   # (build2d imports this module)
+    from affviz.models.lifting import depth_path
+    from affviz.store.atomic import write_bytes
+
+    start = time.perf_counter()
+    demo = Path(demo)
+    render = _renderer()
+    if render is None or not _takes_depth(render):
+        raise FormatError("adding depth needs the renderer affviz.demo.render, which is not there", file=demo)
+    try:
+        manifest = json.loads((demo / "affviz.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise FormatError(f"not a built demo: affviz.json cannot be read ({exc})", file=demo / "affviz.json",
+                          fix="give the folder written by affviz build-demo, e.g. static/demo") from exc
+    samples = {s["id"]: s for s in manifest.get("samples", [])}
+    entries = manifest.get("images") or []
+    if not entries:
+        raise FormatError("this demo has no interaction images to add depth to", file=demo / "affviz.json",
+                          fix="build it with images first (affviz build-demo --source SRC --out DEMO)")
+    cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, dict]] = {}
+    written = size = 0
+    for e in _progress(entries, enabled=progress, desc="depth"):
+        s = samples.get(e["instance"])
+        if s is None:
+            raise FormatError(f"image {e['path']} names instance {e['instance']!r}, which is not a sample",
+                              file=demo / "affviz.json")
+        if e["instance"] not in cache:
+            m = load_sample(demo, s, e["instance"])
+            cache[e["instance"]] = (m.vertices, m.faces, m.points, m.labels)
+        vertices, faces, points, labels = cache[e["instance"]]
+        aff, view = e["affordance"], int(e["view"])
+        contact = points[labels[aff] >= 0.5].astype(np.float64)
+        image, _, _, depth = render(vertices, faces, contact, aff, view=view, size=IMAGE_SIZE,
+                                    seed=_image_seed(e["instance"], aff, view), with_depth=True)
+        if _jpeg_bytes(image) != (demo / e["path"]).read_bytes():
+            raise FormatError(f"re-rendering {e['path']} does not give the stored picture, so its depth would not "
+                              "match it", file=demo / e["path"],
+                              fix="rebuild the whole demo (affviz build-demo --source SRC --out DEMO)")
+        data = _depth_bytes(depth)
+        write_bytes(depth_path(demo / e["path"]), data)
+        written += 1
+        size += len(data)
+    return {"demo": str(demo), "depth_files": written, "bytes": size,
+            "seconds": round(time.perf_counter() - start, 1)}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="affviz build-demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--source", type=Path, required=True,
+    p.add_argument("--source", type=Path,
                    help="where sweethome3d-furniture was extracted (dpkg-deb -x sweethome3d-furniture_*.deb SRC/)")
-    p.add_argument("--out", type=Path, required=True, help="the dataset folder to (re)build, e.g. static/demo")
+    p.add_argument("--out", type=Path, help="the dataset folder to (re)build, e.g. static/demo")
     p.add_argument("--no-images", action="store_true", help="skip the interaction images")
+    p.add_argument("--add-depth", type=Path, metavar="DEMO_FOLDER",
+                   help="only write <image>.depth.npz beside every image of this built demo (no --source needed)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
+    if args.add_depth is None and (args.source is None or args.out is None):
+        p.error("--source and --out are required (or --add-depth DEMO_FOLDER)")
     try:
-        summary = build_demo(args.source, args.out, progress=not args.quiet, images=False if args.no_images else None)
+        if args.add_depth is not None:
+            summary = add_depth(args.add_depth, progress=not args.quiet)
+        else:
+            summary = build_demo(args.source, args.out, progress=not args.quiet,
+                                 images=False if args.no_images else None)
     except AffvizError as exc:
         print(f"affviz build-demo: error: {exc}", file=sys.stderr)
         return 2

@@ -3,10 +3,17 @@
 The user-facing specification is docs/native-format.md. In short::
 
     affviz.json          {"format": "affviz", "version": 1, "samples": [{"id", "class", "split", "points",
-                          "mesh", "labels", "meta"}], "affordances": [...], "questions": "...csv", "images": [...]}
+                          "mesh", "labels", "meta"}], "affordances": [...], "questions": "...csv", "images": [...],
+                          "knowledge": "...csv"}
     points/<id>.npy      (N, 3) or (N, >=3) coordinates as stored (.npz, .ply, .xyz/.txt/.pts, .pcd read too)
     meshes/<id>.glb      anything trimesh loads; without a points file, N points are sampled from its surface
     labels/<id>.npz      one (N,) float array per affordance, named by the affordance
+    knowledge.csv        class,affordance,human,object: PIADv2's two knowledge texts per (class, affordance)
+
+Knowledge text is per (class, affordance), not per image as PIADv2's hk/ok lines are: the native format's images
+are renders or photos grouped by pair, and the texts describe the interaction and the object's geometry, which are
+the pair's. Each task of a pair gets ``Task.knowledge`` and each image ``image.meta["knowledge"]`` (a fresh dict each,
+so a consumer that edits one changes no other); a bad row is a problem and the rest of the dataset opens.
 
 A folder without a manifest opens as one sample per geometry file; its first save writes the manifest. Geometry
 is read lazily (trimesh and open3d are imported only when a sample needs them); opening reads the manifest, the
@@ -50,6 +57,11 @@ SCAN_SUFFIXES = (POINT_SUFFIXES | MESH_SUFFIXES) - {".txt"}
 
 _MESH_FIX = "re-export it as OBJ, GLB or PLY, or give the sample a points file"
 _AFF_NAME = re.compile(r"[a-z0-9][a-z0-9_\-]*")
+KNOWLEDGE_COLUMNS = ("class", "affordance", "human", "object")
+HUMAN_PHRASES = 3                    # GREAT's and QueryMe's text encoders take exactly 3 interaction phrases
+MAX_KNOWLEDGE_BYTES = 64 << 20       # read whole; a few hundred bytes per pair
+_KNOWLEDGE_FIX = ("one row per (class, affordance): class,affordance,\"phrase one, phrase two, phrase three\","
+                  "\"One sentence on the object's geometry.\" (UTF-8, phrases without commas inside them)")
 
 
 # --- small helpers -----------------------------------------------------------------------------------------
@@ -243,6 +255,7 @@ class NativeBackend(Backend):
         self.affordances = self._vocabulary(affordances)
         self._questions = self._load_questions()
         self._images = self._load_images()
+        self._knowledge = self._load_knowledge()
         self.classes = list(dict.fromkeys(e.object_class for e in self._entries.values()))
         self.splits = list(dict.fromkeys(e.split for e in self._entries.values()))
 
@@ -533,6 +546,113 @@ class NativeBackend(Backend):
                                         entry=where, fix=exc.fix)))
         return out
 
+    def _load_knowledge(self) -> dict[tuple[str, str], dict[str, Any]]:
+        """(class, affordance) -> {"human": [3 phrases], "object": sentence} from the ``knowledge`` csv; every image
+        of a pair gets its own copy in ``meta["knowledge"]``. Each bad row is a problem at its line, and left out."""
+        rel = self._manifest.get("knowledge")
+        if rel is None:
+            return {}
+        if not isinstance(rel, str) or not rel:
+            self._problem(f"'knowledge' must be the path of a csv, got {rel!r}; no knowledge text", entry="knowledge",
+                          fix='e.g. "knowledge": "knowledge.csv"')
+            return {}
+        path = self.root / rel
+        try:
+            size = path.stat().st_size if path.is_file() else None
+            data = path.read_bytes() if size is not None and size <= MAX_KNOWLEDGE_BYTES else None
+        except OSError as exc:
+            self._problem(f"cannot read the knowledge file ({exc.strerror}); no knowledge text", file=path)
+            return {}
+        if size is None:
+            self._problem(f"its knowledge file {rel} does not exist; no knowledge text", entry="knowledge",
+                          fix="fix the path (relative to the dataset folder) or remove 'knowledge'")
+            return {}
+        if data is None:
+            self._problem(f"is {size / 1e6:.0f} MB; affviz reads knowledge files up to {MAX_KNOWLEDGE_BYTES >> 20} MB; "
+                          "no knowledge text", file=path, fix="one row per (class, affordance) is a few kB")
+            return {}
+        try:
+            text = data.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            bad_line = data[:exc.start].count(b"\n") + 1
+            self._problem(f"not UTF-8 text (byte {exc.start} of the file); no knowledge text", file=path,
+                          entry=f"line {bad_line}", fix="save the csv as UTF-8")
+            return {}
+        out: dict[tuple[str, str], dict[str, Any]] = {}
+        first_line: dict[tuple[str, str], int] = {}
+        classes = {e.object_class for e in self._entries.values()} | {im.object_class for im in self._images}
+        reader = csv.reader(io.StringIO(text, newline=""))
+        header: list[str] | None = None
+        line = start = 1
+
+        def row_problem(message: str, fix: str = _KNOWLEDGE_FIX) -> None:
+            self._problem(f"{message}; the row is left out", file=path, entry=f"line {start}", fix=fix)
+
+        try:
+            for row in reader:
+                # A row starts on the line after the previous one ended (a quoted field may span lines).
+                line, start = reader.line_num + 1, line
+                if not any(c.strip() for c in row):
+                    continue
+                if header is None:
+                    header = [h.strip().lower() for h in row]
+                    missing = [c for c in KNOWLEDGE_COLUMNS if c not in header]
+                    if missing:
+                        self._problem(f"the header {row} lacks the column(s) {', '.join(missing)}; no knowledge text",
+                                      file=path, entry=f"line {start}", fix=f"start the csv with the line "
+                                                                            f"{','.join(KNOWLEDGE_COLUMNS)}")
+                        return {}
+                    cols = [header.index(c) for c in KNOWLEDGE_COLUMNS]
+                    continue
+                if len(row) <= max(cols):
+                    row_problem(f"the row has {len(row)} fields, fewer than the {len(header)} columns")
+                    continue
+                cls, aff, human, sentence = (row[i].strip() for i in cols)
+                key = (cls.lower(), _aff_name(aff))
+                if key[0] not in classes:
+                    row_problem(f"no sample or image has the class {cls!r}",
+                                fix=f"use one of the dataset's classes: {', '.join(sorted(c for c in classes if c))}")
+                    continue
+                if key[1] not in self.affordances:
+                    row_problem(f"{aff!r} is not an affordance of this dataset",
+                                fix=f"use one of {', '.join(self.affordances)}")
+                    continue
+                phrases = [p.strip() for p in human.split(",")]
+                if len(phrases) != HUMAN_PHRASES or not all(phrases):
+                    empty = " (some empty)" if not all(phrases) else ""
+                    row_problem(f"the human field {human!r} splits on ',' into {len(phrases)} phrases{empty}, "
+                                f"expected {HUMAN_PHRASES} non-empty ones")
+                    continue
+                if not sentence:
+                    row_problem("the object field is empty")
+                    continue
+                if key in out:
+                    self._problem(f"a second row for {key[0]!r}, {key[1]!r} (the first is on line {first_line[key]}); "
+                                  "the first is used", file=path, entry=f"line {start}",
+                                  fix="keep one row per (class, affordance)")
+                    continue
+                out[key], first_line[key] = {"human": phrases, "object": sentence}, start
+        except csv.Error as exc:   # e.g. a NUL byte; the rows before it are kept
+            self._problem(f"cannot read the csv from here on ({exc}); the rows after it are left out", file=path,
+                          entry=f"line {reader.line_num}", fix=_KNOWLEDGE_FIX)
+        if header is None:
+            self._problem("the knowledge csv is empty; no knowledge text", file=path, fix=_KNOWLEDGE_FIX)
+        for im in self._images:
+            found = self._knowledge_of(out, im.object_class or "", im.affordance)
+            if found is not None:
+                im.meta["knowledge"] = found
+        return out
+
+    @staticmethod
+    def _knowledge_of(table: dict[tuple[str, str], dict[str, Any]], cls: str, aff: str) -> dict[str, Any] | None:
+        k = table.get((cls, aff))
+        return {"human": list(k["human"]), "object": k["object"]} if k is not None else None
+
+    def knowledge(self, object_class: str, affordance: str) -> dict[str, Any] | None:
+        """The knowledge text of a (class, affordance): ``{"human": [3 phrases], "object": sentence}`` (a fresh copy),
+        or None when the knowledge csv has no row for it."""
+        return self._knowledge_of(self._knowledge, object_class.strip().lower(), _aff_name(affordance))
+
     # --- reading -----------------------------------------------------------------------------------------
     def sample_ids(self) -> list[str]:
         return list(self._entries)
@@ -586,7 +706,8 @@ class NativeBackend(Backend):
     def tasks(self, split: str | None = None) -> list[Task]:
         """One task per (sample, affordance with a point >= 0.5), in sample then vocabulary order.
 
-        Query: the (class, affordance)'s Question0, and its first image showing another instance (else any).
+        Query: the (class, affordance)'s Question0, and its first image showing another instance (else any), and
+        its knowledge text (the ``knowledge`` csv's row).
         """
         out = []
         order = {a: i for i, a in enumerate(self.affordances)}
@@ -603,7 +724,8 @@ class NativeBackend(Backend):
                 images = [im for im in self._images if im.object_class == cls and im.affordance == aff]
                 image = next((im for im in images if im.meta.get("instance") != e.id), images[0] if images else None)
                 out.append(Task(id=f"{e.id}/{aff}", sample_id=e.id, affordance=aff, split=e.split,
-                                question=questions[0] if questions else None, image=image))
+                                question=questions[0] if questions else None, image=image,
+                                knowledge=self.knowledge(cls, aff)))
         return out
 
     # --- writing -----------------------------------------------------------------------------------------

@@ -66,6 +66,7 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
     problems = [p.as_dict() for p in ds.problems]
     problems += [e for e in read_errors if e not in problems]
     tasks_per_split = {split: len(ts) for split, ts in tasks.items()}
+    image_tasks = [t for ts in tasks.values() for t in ts if t.image is not None]
     extra = {"images": {"count": len(grids), "sizes": dict(grid_sizes.most_common()),
                         "with_instructions": grids_with_instructions}} if grids else {}
     return {
@@ -83,6 +84,9 @@ def describe(ds: Dataset, *, progress: Callable[[Iterable], Iterable] | None = N
             "labelled_without_questions": sorted(f"{c}/{a}" for c, a in pairs_labelled - pairs_with_questions),
             "with_images": len(pairs_with_images),
         },
+        # GREAT and QueryMe need the knowledge text (hk/ok) beside the image: how many image tasks have it.
+        "knowledge": {"image_tasks": len(image_tasks),
+                      "with_knowledge": sum(t.knowledge is not None for t in image_tasks)},
         "unsaved_edits": len(ds.unsaved),
         "problems": problems,
         **extra,
@@ -143,6 +147,10 @@ def format_summary(info: dict) -> str:
     pairs = info["pairs"]
     lines.append(f"(class, affordance) pairs labelled: {pairs['labelled']}, with questions: "
                  f"{pairs['labelled_with_questions']}, with interaction images: {pairs['with_images']}")
+    knowledge = info.get("knowledge") or {}
+    if knowledge.get("image_tasks"):
+        lines.append(f"image tasks with knowledge text (GREAT, QueryMe): {knowledge['with_knowledge']} of "
+                     f"{knowledge['image_tasks']}")
     if info["unsaved_edits"]:
         lines.append(f"{info['unsaved_edits']} journaled edits are not yet written into the dataset files "
                      "(they are shown; the next save writes them)")

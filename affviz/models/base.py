@@ -11,7 +11,7 @@ from affviz.core.arrays import label_fault
 from affviz.core.errors import AffvizError
 from affviz.core.sample import Box, InteractionImage
 
-INPUTS = frozenset({"text", "image", "boxes", "knowledge", "target"})
+INPUTS = frozenset({"text", "image", "boxes", "knowledge", "target", "image_path"})
 
 
 _SCORES_LEAD = {"type": "something that is not real numbers", "shape": "scores of the wrong shape",
@@ -50,7 +50,7 @@ class MissingInput(AffvizError):
 def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | None = None,
                 image: np.ndarray | InteractionImage | None = None, boxes: Mapping[str, Box | None] | None = None,
                 knowledge: dict | None = None, target: Mapping[str, str | None] | None = None,
-                entry: object = None) -> dict:
+                image_path: str | os.PathLike | None = None, entry: object = None) -> dict:
     """The keyword arguments of ``predict`` for a model reading ``inputs``: what it reads, nothing else.
 
     One policy for ``affviz eval``, training's check and the viewer: a model whose question, image or task is
@@ -59,7 +59,9 @@ def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | 
     dataset's :class:`InteractionImage`, read only when the model reads images, its boxes then the default
     ``boxes``; ``boxes`` drops unknown (None) boxes; ``knowledge`` is passed when given. ``target`` is what the task
     asks about, ``{"affordance": ..., "shape": object class or None}`` (the highlighter makes its prompt of it);
-    a model reading it is not run without one. ``entry`` names the task in the error.
+    a model reading it is not run without one. ``image_path`` is the image's file (a dataset image's own path when
+    ``image`` is an :class:`InteractionImage`), for models that read what is stored beside it (QueryMe: its depth
+    map); it is optional: None for an uploaded image. ``entry`` names the task in the error.
     """
     q: dict = {}
     if "text" in inputs:
@@ -72,12 +74,15 @@ def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | 
         if isinstance(image, InteractionImage):
             from affviz.core.images import read_image
 
+            image_path = image_path if image_path is not None else image.path
             if boxes is None:
                 boxes = {"subject": image.subject_box, "object": image.object_box}
             image = read_image(image.path)   # pixel count checked before decoding
         q["image"] = image
         if "boxes" in inputs:
             q["boxes"] = {k: v for k, v in (boxes or {}).items() if v is not None}
+        if "image_path" in inputs:
+            q["image_path"] = image_path
     if "task" in inputs:
         if task is None:
             raise MissingInput("no saved prediction for this task: the query is not one of the dataset's tasks",
@@ -96,9 +101,10 @@ def build_query(inputs: frozenset[str], *, task: str | None = None, text: str | 
 class GroundingModel(Protocol):
     """Maps an object's points and a query to per-point affordance scores.
 
-    ``inputs`` is the subset of {"text", "image", "boxes", "knowledge", "target"} the model reads. ``predict`` takes
-    the points as stored, (N, 3), and returns (N,) float32 scores in [0, 1]; the model normalises internally. Outputs
-    are deterministic for a given ``seed`` (models with random sampling, e.g. farthest point sampling, seed it).
+    ``inputs`` is the subset of {"text", "image", "boxes", "knowledge", "target", "image_path"} the model reads.
+    ``predict`` takes the points as stored, (N, 3), and returns (N,) float32 scores in [0, 1]; the model normalises
+    internally. Outputs are deterministic for a given ``seed`` (models with random sampling, e.g. farthest point
+    sampling, seed it).
     """
 
     name: str

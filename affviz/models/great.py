@@ -208,12 +208,13 @@ class TextEncoder(nn.Module):
         return self.text_resizer(out.pooler_output)
 
 
-def split_human_knowledge(hk) -> list[str]:
-    """An hk line (str) or its phrases -> exactly 3 phrases, split on ``,`` as GREAT's ``Text_Encoder``."""
+def split_human_knowledge(hk, *, who: str = "GREAT") -> list[str]:
+    """An hk line (str) or its phrases -> exactly 3 phrases, split on ``,`` as GREAT's ``Text_Encoder``; ``who``
+    names the model in the error."""
     line = hk if isinstance(hk, str) else ",".join(str(p) for p in hk)
     phrases = line.split(",")
     if len(phrases) != N_PHRASES:
-        raise AffvizError(f"GREAT needs exactly {N_PHRASES} comma-separated human-knowledge phrases, got "
+        raise AffvizError(f"{who} needs exactly {N_PHRASES} comma-separated human-knowledge phrases, got "
                           f"{len(phrases)}: {line!r}",
                           fix="give knowledge={'human': [3 phrases without commas], 'object': sentence}")
     return phrases

@@ -26,10 +26,12 @@ MODEL_OPTIONS = {
                     "AFFVIZ_ROBERTA)",
     "clip": "CLIP for the highlighter: a transformers CLIP folder or an OpenCLIP checkpoint file (or set AFFVIZ_CLIP)",
     "prompts": "the highlighter's prompt templates: a JSON or CSV file whose rows replace or add to the paper's",
+    "depth_model": "a transformers depth-estimation model folder: lifts interaction images that have no stored depth "
+                   "map to 3D, for queryme",
 }
 _BUILTIN_MODULES = ("affviz.models.default_text", "affviz.models.default_image", "affviz.models.pointrefer",
                     "affviz.models.iagnet", "affviz.models.great", "affviz.models.default_2d",
-                    "affviz.models.iagnet2d", "affviz.models.highlighter")
+                    "affviz.models.iagnet2d", "affviz.models.highlighter", "affviz.models.queryme_model")
 
 
 class ModelError(AffvizError):
@@ -96,18 +98,22 @@ class ModelSpec:
     """What ``--model`` (and the page's *Add a model*) names, parsed once by :meth:`parse`.
 
     ``name``: a registered name, an entry point or ``module:factory``; ``checkpoint``: the path after ``=`` (None
-    without one); ``predictions``: a folder of saved predictions (then ``name`` is its path). ``label`` is how tables
-    and panes name the model: the name, ``NAME[checkpoint stem]``, or the folder's name.
+    without one); ``predictions``: a folder of saved predictions (then ``name`` is its path); ``keywords``: the
+    factory keywords of ``NAME[key=value,...]``, in the order given (how an ablation is named:
+    ``queryme[use_hoi=false]=ckpt.pt``). ``label`` is how tables and panes name the model: the name with its keywords,
+    then ``[checkpoint stem]``, or the folder's name.
     """
 
     name: str
     checkpoint: Path | None = None
     predictions: Path | None = None
+    keywords: tuple[tuple[str, object], ...] = ()
 
     @classmethod
     def parse(cls, text: str) -> ModelSpec:
-        """``NAME``, ``NAME=CHECKPOINT``, ``module:factory[=CHECKPOINT]`` or a prediction folder's path (a registered
-        name wins over a folder of that name; a folder wins over ``=`` in its path). ModelError for an empty spec."""
+        """``NAME``, ``NAME=CHECKPOINT``, ``module:factory[=CHECKPOINT]``, any of those with ``[key=value,...]``
+        after the name, or a prediction folder's path (a registered name wins over a folder of that name; a folder
+        wins over ``=`` and brackets in its path). ModelError for an empty spec or bad keyword syntax."""
         from affviz.models.predictions import is_prediction_folder
 
         text = str(text)
@@ -120,20 +126,90 @@ class ModelSpec:
         name, checkpoint = cls.split(text)
         if checkpoint == "":
             raise ModelError(f"{text!r} names no checkpoint after '='", fix=f"give {name}=PATH/TO/checkpoint.pt")
-        return cls(name=name, checkpoint=Path(checkpoint) if checkpoint is not None else None)
+        name, keywords = parse_keywords(name, spec=text)
+        return cls(name=name, checkpoint=Path(checkpoint) if checkpoint is not None else None, keywords=keywords)
 
     @staticmethod
     def split(text: str) -> tuple[str, str | None]:
-        """``NAME=PATH`` as (``NAME``, ``PATH``), or (``text``, None) without ``=``. Pure: it reads neither the disk
-        nor the registry, so the page's *Add a model* checks a typed path against the allowed folders first."""
-        name, sep, path = text.partition("=")
-        return name, (path if sep else None)
+        """``NAME=PATH`` as (``NAME``, ``PATH``), or (``text``, None) without ``=``; an ``=`` inside the brackets of
+        ``NAME[key=value,...]`` is a keyword's, so ``NAME[...]`` stays whole. Pure: it reads neither the disk nor the
+        registry, so the page's *Add a model* checks a typed path against the allowed folders first."""
+        start, bracket, eq = 0, text.find("["), text.find("=")
+        if bracket != -1 and (eq == -1 or bracket < eq) and (close := text.find("]", bracket)) != -1:
+            start = close + 1
+        name, sep, path = text[start:].partition("=")
+        return text[:start] + name, (path if sep else None)
+
+    @property
+    def kwargs(self) -> dict[str, object]:
+        """The keywords as the factory gets them."""
+        return dict(self.keywords)
 
     @property
     def label(self) -> str:
         if self.predictions is not None:
             return self.predictions.name
-        return f"{self.name}[{self.checkpoint.stem}]" if self.checkpoint is not None else self.name
+        name = self.name
+        if self.keywords:
+            name += "[" + ",".join(f"{k}={_show_value(v)}" for k, v in self.keywords) + "]"
+        return f"{name}[{self.checkpoint.stem}]" if self.checkpoint is not None else name
+
+
+KEYWORD_SYNTAX = "NAME[key=value,...] or NAME[key=value,...]=CHECKPOINT, e.g. queryme[use_hoi=false]=ckpt.pt"
+
+
+def parse_keywords(text: str, *, spec: str | None = None) -> tuple[str, tuple[tuple[str, object], ...]]:
+    """``NAME[key=value,...]`` as (``NAME``, ((key, value), ...)); ``text`` without brackets as (``text``, ()).
+
+    A value is read as a JSON scalar where it is one (``true``, ``false``, ``null``, ``3``, ``0.5``, ``"3"``), else
+    kept as the string typed; values hold no ``,`` or ``]``. ``checkpoint`` is not a keyword: it goes after ``=``.
+    ModelError, with the syntax as the fix, for anything else; its message quotes ``spec`` (the whole spec)."""
+    if "[" not in text and "]" not in text:
+        return text, ()
+    whole = spec if spec is not None else text
+    name, bracket, rest = text.partition("[")
+    if not bracket or not rest.endswith("]") or "[" in rest or rest.count("]") != 1:
+        raise ModelError(f"{whole!r}: keywords go in one pair of brackets right after the model's name",
+                         fix=f"give {KEYWORD_SYNTAX}")
+    if not name.strip():
+        raise ModelError(f"{whole!r} names no model before '['", fix=f"give {KEYWORD_SYNTAX}")
+    if not rest[:-1].strip():
+        raise ModelError(f"{whole!r} names no keyword inside '[]'", fix=f"drop the brackets, or give {KEYWORD_SYNTAX}")
+    text = whole
+    keywords: dict[str, object] = {}
+    for item in rest[:-1].split(","):
+        key, eq, raw = (part.strip() for part in item.partition("="))
+        if not eq:
+            hint = (f"; {name}[{key}] is how tables label {name}=.../{key}.pt — give the checkpoint after '='"
+                    if key else "")
+            raise ModelError(f"{text!r}: {item.strip()!r} is not key=value{hint}", fix=f"give {KEYWORD_SYNTAX}")
+        if not key.isidentifier():
+            raise ModelError(f"{text!r}: {key!r} is not a keyword name", fix=f"give {KEYWORD_SYNTAX}")
+        if key == "checkpoint":
+            raise ModelError(f"{text!r}: the checkpoint is not a keyword", fix=f"give it after '=': {name}[...]=PATH")
+        if key in keywords:
+            raise ModelError(f"{text!r} gives {key!r} twice", fix="give each keyword once")
+        if not raw:
+            raise ModelError(f"{text!r}: {key}= has no value", fix=f"give {key}=VALUE (true, false, a number or text)")
+        keywords[key] = _keyword_value(raw)
+    return name, tuple(keywords.items())
+
+
+def _keyword_value(raw: str) -> object:
+    import json
+
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        return raw
+    return value if value is None or isinstance(value, (bool, int, float, str)) else raw
+
+
+def _show_value(value: object) -> str:
+    """A keyword's value as typed back: a string that would read as itself bare, else its JSON."""
+    import json
+
+    return value if isinstance(value, str) and _keyword_value(value) == value else json.dumps(value)
 
 
 def _factory_takes(name: str, option: str) -> bool:
@@ -147,13 +223,32 @@ def _factory_takes(name: str, option: str) -> bool:
         return False
 
 
+def _check_keywords(parsed: ModelSpec) -> None:
+    """A ModelError naming the first keyword a registered factory without ``**kwargs`` does not take."""
+    factory = _FACTORIES.get(parsed.name)
+    if factory is None or not parsed.keywords:
+        return
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    for key, _ in parsed.keywords:
+        if key not in params:
+            takes = [k for k in params if k != "checkpoint"]
+            raise ModelError(f"{parsed.name} does not take the keyword {key!r}",
+                             fix=f"its keywords: {', '.join(takes)}" if takes else f"{parsed.name} takes no keywords")
+
+
 def open_model(spec: str | ModelSpec, *, options: Mapping[str, object] | None = None,
                **kwargs) -> GroundingModel:
     """A model from a command-line spec (:class:`ModelSpec`): ``NAME``, ``NAME=CHECKPOINT``, ``module:factory`` or
     a prediction folder. ``options`` are the command line's model options (:data:`MODEL_OPTIONS`: ``--text-encoder``,
     ``--clip``, ``--prompts``): each goes to the factories that name it and is ignored by the others, so one set of
-    options serves a mixed ``--model`` list. ``kwargs`` go to the factory as they are. The model's ``name`` becomes
-    its label in tables and panes (``ModelSpec.label``)."""
+    options serves a mixed ``--model`` list. ``kwargs`` go to the factory as they are, and the spec's keywords
+    (``NAME[key=value,...]``) with them; a keyword the factory does not take is a ModelError naming it. The model's
+    ``name`` becomes its label in tables and panes (``ModelSpec.label``)."""
     from affviz.models.predictions import PredictionFolder
 
     parsed = spec if isinstance(spec, ModelSpec) else ModelSpec.parse(spec)
@@ -161,11 +256,23 @@ def open_model(spec: str | ModelSpec, *, options: Mapping[str, object] | None = 
         return PredictionFolder(parsed.predictions)
     if parsed.checkpoint is not None:
         kwargs["checkpoint"] = parsed.checkpoint
+    for key, value in parsed.keywords:   # what the spec says wins over the command line's model options
+        kwargs.setdefault(key, value)
     for option, value in (options or {}).items():
         if value is not None and _factory_takes(parsed.name, option):
             kwargs.setdefault(option, value)
-    model = create_model(parsed.name, **kwargs)
-    if parsed.checkpoint is not None:
+    _check_keywords(parsed)
+    try:
+        model = create_model(parsed.name, **kwargs)
+    except TypeError as exc:
+        # A factory that passes **kwargs on (to a config, a constructor) learns of a stray keyword only there.
+        if not parsed.keywords:
+            raise
+        named = [k for k, _ in parsed.keywords if f"'{k}'" in str(exc)]
+        what = f"the keyword {named[0]!r}" if named else f"the keywords of {parsed.label!r}"
+        raise ModelError(f"{parsed.name} does not take {what}: {exc}",
+                         fix="drop or rename it (the factory's docstring lists what it takes)") from exc
+    if parsed.checkpoint is not None or parsed.keywords:
         try:
             model.name = parsed.label
         except AttributeError:

@@ -184,6 +184,37 @@ def load_resume_snapshot(path: Path) -> dict:
     return state
 
 
+def write_resume(snapshot: Path, run: dict, net: torch.nn.Module, opt: torch.optim.Optimizer,
+                 rng: np.random.Generator, gen: torch.Generator, **progress) -> None:
+    """Snapshot a training run (weights, optimizer, every random generator, ``progress``: step, epoch, losses …),
+    replaced atomically; :func:`restore_resume` continues from it exactly."""
+    snapshot.parent.mkdir(parents=True, exist_ok=True)
+    state = {"run": run, "model": net.state_dict(), "optimizer": opt.state_dict(), **progress,
+             "numpy_rng": rng.bit_generator.state, "generator": gen.get_state(), "torch_rng": torch.get_rng_state()}
+    replace_file(snapshot, lambda f: torch.save(state, f))
+
+
+def restore_resume(snapshot: Path, run: dict, net: torch.nn.Module, opt: torch.optim.Optimizer,
+                   rng: np.random.Generator, gen: torch.Generator) -> dict | None:
+    """Load a :func:`write_resume` snapshot of the same ``run`` (its key: command options, config, data) into
+    ``net``, ``opt`` and the generators and return its progress; None (and a line saying why) when there is none or
+    it belongs to another run."""
+    if not snapshot.is_file():
+        return None
+    state = load_resume_snapshot(snapshot)
+    if state.get("run") != run:
+        print(f"ignoring {snapshot}: it belongs to another run", file=sys.stderr, flush=True)
+        return None
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    rng.bit_generator.state = state["numpy_rng"]
+    gen.set_state(state["generator"])
+    torch.set_rng_state(state["torch_rng"])
+    print(f"resumed {run.get('name', 'training')} at step {state['step']} (epoch {state['epoch']})",
+          file=sys.stderr, flush=True)
+    return state
+
+
 # ------------------------------------------------------------------------------------------------------ loop
 def _recipe_class(name: str):
     import importlib
@@ -261,33 +292,18 @@ def train(name: str, *, dataset: str | os.PathLike | object = DEMO_DATASET, out:
         snapshot = out / f".{name}.resume.pt"
         run_key = {"name": name, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed, "total": total,
                    "config": recipe.checkpoint_config(), "objects": [o.id for o in objects]}
-        if resume and snapshot.is_file():
-            state = load_resume_snapshot(snapshot)
-            if state.get("run") == run_key:
-                net.load_state_dict(state["model"])
-                opt.load_state_dict(state["optimizer"])
-                step, epoch, ema, losses, spent = (state["step"], state["epoch"], state["ema"], state["losses"],
-                                                   state["seconds"])
-                cpu_spent = state.get("cpu_seconds", 0.0)
-                rng.bit_generator.state = state["numpy_rng"]
-                gen.set_state(state["generator"])
-                torch.set_rng_state(state["torch_rng"])
-                if bar is not None:
-                    bar.update(step)
-                print(f"resumed {name} at step {step} (epoch {epoch})", file=sys.stderr, flush=True)
-            else:
-                print(f"ignoring {snapshot}: it belongs to another run", file=sys.stderr, flush=True)
+        if resume and (state := restore_resume(snapshot, run_key, net, opt, rng, gen)) is not None:
+            step, epoch, ema, losses, spent = (state["step"], state["epoch"], state["ema"], state["losses"],
+                                               state["seconds"])
+            cpu_spent = state.get("cpu_seconds", 0.0)
+            if bar is not None:
+                bar.update(step)
         t0 = time.perf_counter() - spent
         c0 = time.process_time() - cpu_spent
         while step < total:
             if resume and epoch and epoch % SNAPSHOT_EVERY == 0 and step > 0:
-                out.mkdir(parents=True, exist_ok=True)
-                state = {"run": run_key, "model": net.state_dict(), "optimizer": opt.state_dict(),
-                         "step": step, "epoch": epoch, "ema": ema, "losses": losses,
-                         "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
-                         "numpy_rng": rng.bit_generator.state,
-                         "generator": gen.get_state(), "torch_rng": torch.get_rng_state()}
-                replace_file(snapshot, lambda f, state=state: torch.save(state, f))  # type: ignore[misc]  # mypy#15459
+                write_resume(snapshot, run_key, net, opt, rng, gen, step=step, epoch=epoch, ema=ema, losses=losses,
+                             seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
             order = rng.permutation(len(objects))
             for b0 in range(0, len(order), batch):
                 if step >= total:

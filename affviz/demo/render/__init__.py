@@ -5,6 +5,11 @@
 the affordance region, the box around the drawn agent (the "subject", the part that is visible) and the box around the
 object's pixels, both ``(x1, y1, x2, y2)`` in pixels of the returned image (``x2``/``y2`` exclusive, floats).
 
+``with_depth=True`` adds a fourth value: the picture's depth (z-depth of the object, props and agent per output
+pixel, 0 elsewhere) with the camera's intrinsics ``K`` and ``cam_to_world`` in the frame of the given ``vertices``
+(undoing any re-posing of the object), which the demo stores beside each image to lift it to 3D
+(:mod:`affviz.models.lifting`); the picture itself is the same.
+
 Coordinates are metres, z up, real-world scale; ``contact`` holds the points whose label for ``affordance`` is
 >= 0.5. Everything is deterministic for the same inputs (seeded ``numpy.random.Generator``s, no global state).
 
@@ -109,15 +114,42 @@ def _scene(vertices, faces, contact, affordance, view, seed):
     return Scene(mesh, P, str(affordance), rng, look, int(view))
 
 
-def render_debug(vertices, faces, contact, affordance, *, view, size=224, seed=0, agent=True):
+def _rigid_fit(source, target):
+    """(R, t) with target ~ source @ R.T + t (least squares; the planners move the object rigidly)."""
+    cs, ct = source.mean(0), target.mean(0)
+    u, _, vt = np.linalg.svd((source - cs).T @ (target - ct))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, ct - R @ cs
+
+
+def _camera_in_object_frame(cam, vertices, scene_vertices):
+    """OpenCV-style intrinsics ``K`` (pixel (u, v) = (column, row) has its centre at (u, v); x right, y down,
+    z forward) and the 4x4 camera-to-world matrix, world being the frame of the given ``vertices`` (the object as
+    stored), not the frame the planner may have re-posed it into."""
+    K = np.array([[cam.focal, 0, cam.cx - 0.5], [0, cam.focal, cam.cy - 0.5], [0, 0, 1]])
+    to_scene = np.eye(4)
+    to_scene[:3, :3] = (np.diag([1.0, -1.0, 1.0]) @ cam.rotation).T   # camera (right, down, forward) -> scene
+    to_scene[:3, 3] = cam.eye
+    R, t = _rigid_fit(np.asarray(vertices, np.float64).reshape(-1, 3), scene_vertices)
+    scene_to_object = np.eye(4)
+    scene_to_object[:3, :3], scene_to_object[:3, 3] = R.T, -R.T @ t
+    return K, scene_to_object @ to_scene
+
+
+def render_debug(vertices, faces, contact, affordance, *, view, size=224, seed=0, agent=True, depth=False):
     """Like :func:`render_interaction` but returns a dict with the image, boxes, coverage masks ``obj_cov`` /
     ``agent_cov`` (fraction of each output pixel), the ``background`` layer, the camera and the projected contact
-    points ``contact_px`` of the (possibly re-posed) object. ``agent=False`` draws the same scene without the agent."""
+    points ``contact_px`` of the (possibly re-posed) object. ``agent=False`` draws the same scene without the agent.
+    ``depth``: also ``depth`` ((size, size) float32 z-depth in metres, 0 = nothing drawn there), ``K`` and
+    ``cam_to_world`` (see :func:`_camera_in_object_frame`), the camera in the frame of the given ``vertices``."""
     scene = _scene(vertices, faces, contact, affordance, view, seed)
     planner_for(scene.affordance)(scene)
     if not agent:
         scene.capsules.rows = [c for c in scene.capsules.rows if not c.agent]
-    res = compose(scene, size, layers=True)
+    res = compose(scene, size, layers=True, depth=depth)
+    if depth:
+        res["K"], res["cam_to_world"] = _camera_in_object_frame(res["cam"], vertices, scene.mesh.vertices)
     res["object_box"] = coverage_box(res["obj_cov"]) or (0.0, 0.0, float(size), float(size))
     sb = coverage_box(res["agent_cov"])
     if sb is None:     # no agent drawn: the box of the contact points
@@ -151,7 +183,15 @@ def render_object(vertices, faces, contact, affordance, *, view, size=224, seed=
             "sample_bary": res.pop("sample_bary")}
 
 
-def render_interaction(vertices, faces, contact, affordance: str, *, view: int, size: int = 224, seed: int = 0):
-    """Render an interaction image; returns ``(PIL RGB image, subject_box, object_box)`` (see the module doc)."""
-    r = render_debug(vertices, faces, contact, affordance, view=view, size=size, seed=seed)
-    return r["image"].convert("RGB"), r["subject_box"], r["object_box"]
+def render_interaction(vertices, faces, contact, affordance: str, *, view: int, size: int = 224, seed: int = 0,
+                       with_depth: bool = False):
+    """Render an interaction image; returns ``(PIL RGB image, subject_box, object_box)`` (see the module doc).
+
+    ``with_depth``: ``(image, subject_box, object_box, depth)`` with ``depth`` a dict of ``depth`` ((size, size)
+    float32 z-depth in metres, 0 = nothing drawn), ``K`` (3, 3) and ``cam_to_world`` (4, 4) in the frame of the
+    given ``vertices``; the image is the same as without it."""
+    r = render_debug(vertices, faces, contact, affordance, view=view, size=size, seed=seed, depth=with_depth)
+    out = r["image"].convert("RGB"), r["subject_box"], r["object_box"]
+    if with_depth:
+        return (*out, {"depth": r["depth"], "K": r["K"], "cam_to_world": r["cam_to_world"]})
+    return out

@@ -71,12 +71,27 @@ def shade(n_cam, rays_cam, light, amb=0.36, kd=0.68):
     return amb + kd * lam + 0.12 * fill
 
 
-def compose(scene, size, layers=False, surface=False):
+def output_depth(z_all):
+    """(size, size) float32 z-depth (along the optical axis) of what each output pixel shows, 0 where nothing.
+
+    ``z_all``: the 2x samples' depth (>= 1e5 where no triangle or capsule is hit). Per output pixel, the nearest of
+    its four samples that hit the object, a prop or the agent, and only where at least two of the four do, so the
+    pixel's colour is mostly that surface's. The floor and wall are backdrop: left out (they would take most of
+    the points and of the stored size)."""
+    n = z_all.shape[0] // 2
+    z = np.where(z_all < 1e5, z_all, np.inf)
+    quads = z.reshape(n, 2, n, 2).transpose(0, 2, 1, 3).reshape(n, n, 4)
+    hits = np.isfinite(quads).sum(-1)
+    return np.where(hits >= 2, quads.min(-1), 0).astype(np.float32)
+
+
+def compose(scene, size, layers=False, surface=False, depth=False):
     """Draw the scene at 2x and box-filter it to ``size``: a dict with ``image``, the coverage ``obj_cov`` /
     ``agent_cov`` (fraction of each output pixel), the framing camera ``cam`` and, with ``layers``, the
     ``background``. With ``surface``, also what each of the 2x samples shows of the object: ``sample_face``
     ((2 size, 2 size) index into ``scene.mesh.faces``, -1 where the object is not seen) and ``sample_bary``
-    (the hit point's perspective-correct barycentrics in that face)."""
+    (the hit point's perspective-correct barycentrics in that face). With ``depth``, also ``depth``: the z-depth
+    of each output pixel in the camera ``cam`` (:func:`output_depth`)."""
     look = scene.look
     cam1 = framing_camera(scene, size)
     cam = cam1.scaled(2)
@@ -145,6 +160,8 @@ def compose(scene, size, layers=False, surface=False):
     cov_obj = objpix.reshape(size, 2, size, 2).mean((1, 3))
     cov_ag = (agentpix | (edge & ~show_mesh)).reshape(size, 2, size, 2).mean((1, 3))
     res = dict(image=out, obj_cov=cov_obj, agent_cov=cov_ag, cam=cam1)
+    if depth:
+        res["depth"] = output_depth(z_all)
     if surface:     # the object's faces come first in F, so a face id of an object pixel indexes m.faces
         res["sample_face"] = np.where(objpix, fid, -1)
         res["sample_bary"] = bary
