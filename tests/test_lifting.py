@@ -224,20 +224,6 @@ def test_a_corrupt_or_incomplete_depth_file_is_refused_with_its_name(tmp_path):
     assert zipfile.is_zipfile(whole)
 
 
-@pytest.fixture(scope="module")
-def tiny_dpt(tmp_path_factory) -> Path:
-    """A DPT depth-estimation model with random weights, built from a small config and saved like a download."""
-    from transformers import DPTConfig, DPTForDepthEstimation, DPTImageProcessor
-
-    folder = tmp_path_factory.mktemp("dpt")
-    config = DPTConfig(hidden_size=16, num_hidden_layers=4, num_attention_heads=2, intermediate_size=32,
-                       image_size=32, patch_size=8, backbone_out_indices=[0, 1, 2, 3], neck_hidden_sizes=[8, 8, 8, 8],
-                       fusion_hidden_size=8, head_hidden_size=8, reassemble_factors=[4, 2, 1, 0.5])
-    DPTForDepthEstimation(config).save_pretrained(folder)
-    DPTImageProcessor(size={"height": 32, "width": 32}).save_pretrained(folder)
-    return folder
-
-
 def test_a_depth_model_from_a_local_folder_lifts_an_image(tiny_dpt):
     model = DepthModel(tiny_dpt)
     image = Image.open(DEMO / "images" / "mug_katorlegaz_coffee-mug_grasp_0.jpg").convert("RGB")

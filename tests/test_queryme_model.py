@@ -175,20 +175,6 @@ def test_train_eval_and_the_noise_sweep_on_the_command_line(tiny, trained, tmp_p
     assert "queryme[queryme]" in capsys.readouterr().out and (tmp_path / "sweep.png").is_file()
 
 
-@pytest.fixture(scope="module")
-def tiny_dpt(tmp_path_factory) -> Path:
-    """A DPT depth-estimation model with random weights from a small config, saved like a download."""
-    from transformers import DPTConfig, DPTForDepthEstimation, DPTImageProcessor
-
-    folder = tmp_path_factory.mktemp("dpt")
-    config = DPTConfig(hidden_size=16, num_hidden_layers=4, num_attention_heads=2, intermediate_size=32,
-                       image_size=32, patch_size=8, backbone_out_indices=[0, 1, 2, 3], neck_hidden_sizes=[8, 8, 8, 8],
-                       fusion_hidden_size=8, head_hidden_size=8, reassemble_factors=[4, 2, 1, 0.5])
-    DPTForDepthEstimation(config).save_pretrained(folder)
-    DPTImageProcessor(size={"height": 32, "width": 32}).save_pretrained(folder)
-    return folder
-
-
 def test_piadv2_trains_with_a_depth_model_or_as_the_2d_image_ablation(tmp_path, tiny_dpt):
     """PIADv2 images have no stored depth: a depth model lifts them, or Table 3's "x 3DHOI" reads the image."""
     from affviz.models.queryme_training import train_queryme

@@ -107,7 +107,7 @@ def train_queryme(*, dataset: str | os.PathLike | object = DEMO_DATASET, setting
     from affviz.models.lifting import DepthModel, lift
     from affviz.models.queryme import QueryMe, QueryMeConfig, loss, save
     from affviz.models.queryme_model import KnowledgeText, cloud_tensor, pad_clouds
-    from affviz.models.training import augment_view, restore_resume, write_resume
+    from affviz.models.training import augment_view, optimizer_step, restore_resume, write_resume
 
     ds: Any = (open_dataset(dataset, **({"setting": setting} if setting else {}))
                if isinstance(dataset, (str, os.PathLike)) else dataset)
@@ -221,12 +221,7 @@ def train_queryme(*, dataset: str | os.PathLike | object = DEMO_DATASET, setting
                 for group in opt.param_groups:
                     group["lr"] = _lr_at(step, total, lr, warmup)
                 result = net(torch.from_numpy(np.stack(xyz)), generator=gen, **kw)
-                value_t = loss(result.logits, torch.from_numpy(np.stack(targets)))
-                opt.zero_grad(set_to_none=True)
-                value_t.backward()
-                torch.nn.utils.clip_grad_norm_(params, 1.0)
-                opt.step()
-                value = float(value_t.detach())
+                value = optimizer_step(opt, params, loss(result.logits, torch.from_numpy(np.stack(targets))))
                 losses.append(value)
                 ema = value if ema is None else 0.95 * ema + 0.05 * value
                 step += 1

@@ -184,6 +184,15 @@ def load_resume_snapshot(path: Path) -> dict:
     return state
 
 
+def optimizer_step(opt: torch.optim.Optimizer, params, loss: Tensor) -> float:
+    """One step of every affviz trainer: backward, gradients clipped at norm 1.0, the optimiser's step; the loss."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+    return float(loss.detach())
+
+
 def write_resume(snapshot: Path, run: dict, net: torch.nn.Module, opt: torch.optim.Optimizer,
                  rng: np.random.Generator, gen: torch.Generator, **progress) -> None:
     """Snapshot a training run (weights, optimizer, every random generator, ``progress``: step, epoch, losses …),
@@ -325,13 +334,7 @@ def train(name: str, *, dataset: str | os.PathLike | object = DEMO_DATASET, out:
                 levels = net.points_encoder(xyz, start=None, generator=gen)
                 logits, aux = recipe.forward(levels, queries, owner_t)
                 loss = focal_dice_loss(logits, target)
-                if aux is not None:
-                    loss = loss + aux
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 1.0)
-                opt.step()
-                value = float(loss.detach())
+                value = optimizer_step(opt, params, loss + aux if aux is not None else loss)
                 losses.append(value)
                 ema = value if ema is None else 0.95 * ema + 0.05 * value
                 step += 1
