@@ -41,6 +41,12 @@ def _cmd_journal(args: argparse.Namespace) -> int:
         moved = ds.move_journal_aside()
         print(f"affviz: moved the journal aside to {moved}" if moved else "affviz: there is no journal to move")
         return 0
+    if args.flush:
+        waiting = len(ds.unsaved)
+        ds.flush()   # raises (naming the file) what cannot be written: those edits stay pending
+        print(f"affviz: wrote {waiting} pending channel(s) into the dataset files" if waiting else
+              "affviz: nothing pending: the files hold every journaled edit")
+        return 0
     if args.drop_pending is not None:
         dropped = ds.drop_pending(args.drop_pending or None)
         print(f"affviz: set {len(dropped)} pending edit(s) aside: {', '.join(f'#{i}' for i in dropped) or 'none'} "
@@ -159,14 +165,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.settings is not None and args.task != "grounding":
         raise AffvizError(f"--settings evaluates 3D grounding on a PIAD / PIADv2 folder, not --task {args.task}",
                           fix="drop --settings")
+    _check_ray_options(args)
+    if args.ray is not None and (args.settings is not None or args.noise_sweep is not None or args.task == "2d"):
+        raise AffvizError("--ray runs eval's plain 3D table and predict; not --settings, --noise-sweep or --task 2d",
+                          fix="drop --ray for these, or run `affviz predict --ray` and evaluate the folder it writes")
     if args.settings is not None:
         return _cmd_eval_settings(args)
     if args.markdown:
         raise AffvizError("--markdown prints the --settings table", fix="add --settings, or drop --markdown")
     if args.task == "2d":
         return _cmd_eval_2d(args)
-    from affviz.evaluation import (NOISE_RHOS, evaluate, format_tables, has_placeholder, noise_sweep, protocol_seeds,
-                                   table_records, write_csv)
+    from affviz.evaluation import (NOISE_RHOS, cli_batch_size, evaluate, format_tables, has_placeholder, noise_sweep,
+                                   protocol_seeds, table_records, write_csv)
     from affviz.formats import open_dataset
 
     for spec in args.model:
@@ -184,7 +194,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.noise_sweep is not None:
         rhos = tuple(float(x) for x in args.noise_sweep.split(",")) if args.noise_sweep else None
         sweep = noise_sweep(ds, models, split=args.split, seeds=seeds, offset=args.noise_offset,
-                            rhos=rhos or NOISE_RHOS)
+                            rhos=rhos or NOISE_RHOS, batch_size=cli_batch_size(args))
         plot = sweep.plot(args.plot)
         if not quiet_stdout:
             print(sweep.format())
@@ -195,7 +205,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if args.csv:
             write_csv(args.csv, sweep.records())
         return 0
-    results = [evaluate(ds, m, split=args.split, seeds=seeds) for m in models]
+    if args.ray is not None:
+        results = _evaluate_on_ray(ds, models, args, seeds)
+    else:
+        results = [evaluate(ds, m, split=args.split, seeds=seeds, batch_size=cli_batch_size(args)) for m in models]
     if not quiet_stdout:
         print(format_tables(results, by=by))
     if args.json:
@@ -206,15 +219,50 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate_on_ray(ds, models: list, args: argparse.Namespace, seeds) -> list:
+    """``eval --ray``: each model's tasks on the cluster (affviz.cluster), one after the other; each answer is kept in a
+    resume folder until every model is done, so the same command run again after a stop goes on from there."""
+    from affviz.cluster import RayRunner, connect, disconnect, resume_folder
+    from affviz.evaluation import cli_batch_size, evaluate
+
+    owns = connect(args.ray, workers=args.workers)
+    try:
+        results, runners = [], []
+        for spec, m in zip(args.model, models):
+            folder, key = resume_folder(spec, args.path, format=ds.format, setting=None, seeds=seeds,
+                                        options=_model_options(args))
+            with RayRunner(args.ray, spec=spec, root=args.path, format=ds.format, batch_size=cli_batch_size(args),
+                           workers=args.workers, options=_model_options(args), resume=folder,
+                           resume_key=key) as runner:
+                results.append(evaluate(ds, m, split=args.split, seeds=seeds, batch_size=cli_batch_size(args),
+                                        runner=runner))
+            runners.append(runner)
+        for r in runners:
+            r.clear_resume()
+        return results
+    finally:
+        if owns:
+            disconnect()
+
+
 def _cmd_predict(args: argparse.Namespace) -> int:
-    from affviz.evaluation import protocol_seeds, save_predictions
+    from affviz.evaluation import cli_batch_size, protocol_seeds, save_predictions
     from affviz.formats import open_dataset
 
+    _check_ray_options(args)
     ds = open_dataset(args.path, format=args.format)
     [model] = _open_models([args.model], args)
     seeds = protocol_seeds(ds.format, votes=args.votes)
-    m = save_predictions(ds, model, args.out, spec=args.model, split=args.split, seeds=seeds,
-                         overwrite=args.overwrite)
+    if args.ray is not None:
+        from affviz.cluster import RayRunner
+
+        with RayRunner(args.ray, spec=args.model, root=args.path, format=ds.format, batch_size=cli_batch_size(args),
+                       workers=args.workers, options=_model_options(args)) as runner:
+            m = save_predictions(ds, model, args.out, spec=args.model, split=args.split, seeds=seeds,
+                                 overwrite=args.overwrite, batch_size=cli_batch_size(args), runner=runner)
+    else:
+        m = save_predictions(ds, model, args.out, spec=args.model, split=args.split, seeds=seeds,
+                             overwrite=args.overwrite, batch_size=cli_batch_size(args))
     print(f"affviz: wrote {m['tasks']} predictions of {model.name} to {args.out}"
           + (f" ({len(m['skipped'])} tasks skipped, e.g. {m['skipped'][0]['task']}: {m['skipped'][0]['reason']})"
              if m["skipped"] else ""))
@@ -295,7 +343,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     return serve(args.path, host=args.host, port=args.port, read_only=args.read_only, models=args.model,
                  token=args.token, allow_add_model=args.allow_add_model or (),
-                 allow_model_code=args.allow_model_code, model_options=_model_options(args))
+                 allow_model_code=args.allow_model_code, model_options=_model_options(args),
+                 write_delay=args.write_delay)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -357,6 +406,28 @@ def _cmd_models(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_ray_options(args: argparse.Namespace) -> None:
+    if args.workers is not None and args.ray is None:
+        raise AffvizError("--workers is the number of Ray workers: it goes with --ray",
+                          fix="add --ray (a cluster on this machine) or --ray ADDRESS, or drop --workers")
+    if args.workers is not None and args.workers < 1:
+        raise AffvizError(f"--workers must be at least 1, got {args.workers}")
+    if args.ray is not None:    # before the models load: a wrong address is said at once
+        from affviz.cluster import check_reachable
+
+        check_reachable(args.ray)
+
+
+def _add_ray_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the tasks on a Ray cluster (pip install 'affviz[cluster]'): alone, one started on this "
+                        "machine; auto, HOST:6379 or ray://HOST:10001 (pip install 'ray[client]') joins a running "
+                        "one (the dataset and checkpoints must be at the same path on every machine); same outputs "
+                        "as without it")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="with --ray: worker processes, each with its own copy of the model (default: every CPU)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="affviz", description="See, compare and correct 3D affordance datasets.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -369,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=MODEL_HELP + "; default: default-text and default-image, except on articulated "
                                      "(partnet) data: no grounding model, the MAAL actionability pane beside the GT")
     s.add_argument("--read-only", action="store_true", help="refuse every edit")
+    s.add_argument("--write-delay", type=float, default=None, metavar="S",
+                   help="seconds a save's file rewrite may wait, to be coalesced with the next saves (default 2; "
+                        "0: at once in the background); every save is in the journal when acknowledged")
     s.add_argument("--token", default=None,
                    help="the secret the page's address must carry (?token=...); default $AFFVIZ_TOKEN, else a "
                         "random one when --host is not loopback, none on loopback")
@@ -408,6 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--by", default="", help="extra tables: class, affordance or class,affordance")
     e.add_argument("--votes", type=int, default=None, metavar="N",
                    help="average N passes seeded 0 … N-1 instead of the dataset's protocol")
+    e.add_argument("--batch-size", type=int, default=None, metavar="N",
+                   help="(task, seed) passes per forward of the model (default 8; the same numbers as 1)")
     e.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                    help="per-task rows and tables as JSON (raw fractions), to FILE or stdout")
     e.add_argument("--csv", type=Path, default=None, metavar="FILE",
@@ -424,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="2d: IAG-Net 2D's mIoU and F^w_beta per affordance and object on images (PATH, or its 2d/ "
                         "set); actionability: MAAL's F-score and sample-success on an articulated dataset (its own "
                         "options: `affviz eval --task actionability --help`)")
+    _add_ray_options(e)
     _add_model_options(e)
     e.set_defaults(func=_cmd_eval)
 
@@ -434,8 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, required=True, help="the prediction folder (one .npy per task id)")
     r.add_argument("--split", default=None, help="one split (default: all tasks)")
     r.add_argument("--votes", type=int, default=None, metavar="N", help="as for eval")
+    r.add_argument("--batch-size", type=int, default=None, metavar="N", help="as for eval (default 8)")
     r.add_argument("--overwrite", action="store_true", help="replace the predictions already in --out")
     r.add_argument("--format", default=None, help=FORMAT_HELP)
+    _add_ray_options(r)
     _add_model_options(r)
     r.set_defaults(func=_cmd_predict)
 
@@ -505,13 +584,15 @@ def build_parser() -> argparse.ArgumentParser:
     j.add_argument("--sample", default=None, help="only this sample's edits")
     j.add_argument("--drop-pending", nargs="*", type=int, default=None, metavar="ID",
                    help="set pending edits (all, or these ids) aside: never written, kept in the journal")
+    j.add_argument("--flush", action="store_true",
+                   help="write every pending edit (journaled, not yet in the files) into the dataset files now")
     j.add_argument("--move-aside", action="store_true",
                    help="rename a damaged journal.sqlite to journal.damaged-<time>.sqlite; saves start a new one")
     j.add_argument("--format", default=None, help=FORMAT_HELP)
     j.set_defaults(func=_cmd_journal)
 
     b = sub.add_parser("bench", help="run benchmarks (by hand; they never fail)")
-    b.add_argument("names", nargs="*", help="benchmarks to run (default: all)")
+    b.add_argument("names", nargs="*", help="benchmarks to run (default: all but scale, which writes ~4 GB)")
     b.add_argument("--list", action="store_true", help="list the benchmarks")
     b.add_argument("--json", action="store_true")
     b.add_argument("--quick", action="store_true", help="fewer repeats and smaller fixtures")

@@ -12,7 +12,7 @@ import csv
 import math
 import sys
 import zlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +27,20 @@ from affviz.models.base import build_query, check_scores
 GROUPS = {"class": "object_class", "affordance": "affordance"}
 PROTOCOLS = {"laso": (0, 1, 2), "piad": (42,), "piadv2": (42,)}
 NOISE_RHOS = (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.85)
+
+
+# (task, seed) passes per model call in ``affviz eval`` / ``predict`` (``--batch-size``); chosen by measuring
+# (docs/models.md §1): no size was slower than 1, larger ones did not separate from 8, and 8 bounds the memory.
+DEFAULT_BATCH_SIZE = 8
+
+
+def cli_batch_size(args) -> int:
+    """``--batch-size`` of parsed CLI arguments, :data:`DEFAULT_BATCH_SIZE` when not given; at least 1."""
+    n = getattr(args, "batch_size", None)
+    n = DEFAULT_BATCH_SIZE if n is None else int(n)
+    if n < 1:
+        raise AffvizError(f"--batch-size must be at least 1, got {n}")
+    return n
 
 
 def protocol_seeds(dataset_format: str, *, votes: int | None = None) -> tuple[int, ...]:
@@ -71,45 +85,122 @@ def query_of(task: Task, inputs: frozenset[str], object_class: str | None = None
                        target={"affordance": task.affordance, "shape": object_class}, entry=task.id)
 
 
+# A runner (``affviz.cluster``'s Ray runner) answers tasks elsewhere: ``runner(tasks, seeds)`` yields ``(task id,
+# prediction (the mean over the seeds) or None, reason or None)`` in any order; with ``points_of`` (the noise sweep)
+# it is called as ``runner(tasks, seeds, points_of=points_of)``.
+Runner = Callable[..., Iterator[tuple[str, "np.ndarray | None", "str | None"]]]
+
+
 def run_tasks(ds: Dataset, model, tasks: Sequence[Task], *, seeds: Sequence[int] = (0,), progress: bool = True,
-              points_of: Callable[[Task, np.ndarray], np.ndarray] | None = None, desc: str | None = None):
+              points_of: Callable[[Task, np.ndarray], np.ndarray] | None = None, desc: str | None = None,
+              batch_size: int = 1, runner: Runner | None = None):
     """Yield ``(task, sample, prediction, None)`` per task, or ``(task, None, None, reason)`` for a task the model
     cannot answer (no question, no saved prediction, a broken image, a wrong-length output …).
 
     The prediction is the mean over ``seeds``; ``points_of(task, points)`` may replace the points (the noise sweep).
+    ``batch_size`` (task, seed) passes go to the model at once (:func:`affviz.models.base.predict_many`: its
+    ``predict_batch`` when it has one); the stream is the same as with 1, in task order — a batch that fails is run
+    again pass by pass, so one bad task only skips itself. ``runner`` (see :data:`Runner`) runs the passes elsewhere;
+    the samples are still read here, and the tuples come in the runner's order.
     """
-    it = tasks
+    if batch_size < 1:
+        raise AffvizError(f"--batch-size must be at least 1, got {batch_size}")
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(tasks, desc=desc or model.name, unit="task", file=sys.stderr)
-    for task in it:
+        bar = tqdm(total=len(tasks), desc=desc or model.name, unit="task", file=sys.stderr)
+    stream = (_run_remote(ds, model, tasks, seeds, points_of, runner) if runner is not None else
+              _run_local(ds, model, tasks, seeds, points_of, batch_size))
+    try:
+        for item in stream:
+            if bar is not None:
+                bar.update(1)
+            yield item
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _prepare(ds: Dataset, model, task: Task, points_of):
+    """(sample, points, query) of a task; AffvizError when it cannot be run."""
+    sample = ds.sample(task.sample_id)
+    points = sample.points if points_of is None else points_of(task, sample.points)
+    return sample, points, query_of(task, model.inputs, sample.object_class)
+
+
+def _run_local(ds: Dataset, model, tasks: Sequence[Task], seeds: Sequence[int], points_of, batch_size: int):
+    from affviz.models.base import predict_many
+
+    seeds = [int(s) for s in seeds]
+    batched = batch_size > 1 and getattr(model, "predict_batch", None) is not None
+    for b0 in range(0, len(tasks), batch_size):
+        chunk = tasks[b0:b0 + batch_size]
+        ready: dict[int, tuple] = {}
+        failed: dict[int, str] = {}
+        for i, task in enumerate(chunk):
+            try:
+                ready[i] = _prepare(ds, model, task, points_of)
+            except AffvizError as exc:
+                failed[i] = str(exc)
+        # The chunk's (task, seed) passes in task then seed order, batch_size per call.
+        passes = [(i, s) for i in ready for s in seeds]
+        outs: dict[tuple[int, int], np.ndarray] = {}
+        for p0 in range(0, len(passes), batch_size):
+            part = passes[p0:p0 + batch_size]
+            got = None
+            if batched:
+                try:
+                    got = predict_many(model, [ready[i][1] for i, _ in part], [ready[i][2] for i, _ in part],
+                                       [s for _, s in part])
+                except Exception:  # noqa: BLE001 — find the culprit: each pass alone, as with --batch-size 1
+                    got = None
+            for k, (i, s) in enumerate(part):
+                if i in failed:
+                    continue
+                try:
+                    out = got[k] if got is not None else model.predict(ready[i][1], seed=s, **ready[i][2])
+                    outs[(i, s)] = checked_scores(model.name, out, len(ready[i][1]), entry=chunk[i].id)
+                except AffvizError as exc:
+                    failed[i] = str(exc)
+        for i, task in enumerate(chunk):
+            if i in failed:
+                yield task, None, None, failed[i]
+            else:
+                yield task, ready[i][0], np.mean([outs[(i, s)] for s in seeds], axis=0).astype(np.float32), None
+
+
+def _run_remote(ds: Dataset, model, tasks: Sequence[Task], seeds: Sequence[int], points_of, runner: Runner):
+    by_id = {t.id: t for t in tasks}
+    answers = runner(list(tasks), tuple(int(s) for s in seeds), **({"points_of": points_of} if points_of else {}))
+    for task_id, pred, reason in answers:
+        task = by_id[task_id]
+        if reason is not None:
+            yield task, None, None, reason
+            continue
         try:
             sample = ds.sample(task.sample_id)
-            points = sample.points if points_of is None else points_of(task, sample.points)
-            query = query_of(task, model.inputs, sample.object_class)
-            pred = np.mean([checked_scores(model.name, model.predict(points, seed=s, **query), len(points),
-                                           entry=task.id)
-                            for s in seeds], axis=0).astype(np.float32)
+            yield task, sample, checked_scores(model.name, pred, len(sample.points), entry=task.id), None
         except AffvizError as exc:
             yield task, None, None, str(exc)
-            continue
-        yield task, sample, pred, None
 
 
 def evaluate(ds: Dataset, model, *, split: str | None = None, seeds: Sequence[int] = (0,),
              progress: bool = True, points_of: Callable[[Task, np.ndarray], np.ndarray] | None = None,
-             desc: str | None = None) -> Evaluation:
+             desc: str | None = None, batch_size: int = 1, runner: Runner | None = None) -> Evaluation:
     """Metrics of ``model`` on every task of ``split``; the prediction of a task is the mean over ``seeds``.
 
     Tasks a model cannot answer, or whose sample has no labels for the affordance, are listed in ``skipped``.
+    ``batch_size`` and ``runner``: as :func:`run_tasks`; rows and skipped tasks are in task order whatever the
+    runner's order, so the tables are the same.
     """
     import time
 
     rows, skipped = [], []
     t0 = time.perf_counter()
-    for task, sample, pred, reason in run_tasks(ds, model, ds.tasks(split), seeds=seeds, progress=progress,
-                                                points_of=points_of,
+    tasks = ds.tasks(split)
+    for task, sample, pred, reason in run_tasks(ds, model, tasks, seeds=seeds, progress=progress,
+                                                points_of=points_of, batch_size=batch_size, runner=runner,
                                                 desc=desc or f"{model.name} on {split or 'all'}"):
         gt = sample.labels.get(task.affordance) if sample is not None else None
         if reason is None and gt is None:
@@ -119,6 +210,10 @@ def evaluate(ds: Dataset, model, *, split: str | None = None, seeds: Sequence[in
             continue
         rows.append({"task": task.id, "sample_id": task.sample_id, "object_class": sample.object_class,
                      "affordance": task.affordance, **sample_metrics(pred, gt)})
+    if runner is not None:
+        order = {t.id: k for k, t in enumerate(tasks)}
+        rows.sort(key=lambda r: order[r["task"]])
+        skipped.sort(key=lambda r: order[r["task"]])
     tables = aggregate(rows) if rows else {}
     # A prediction folder answers the same whatever the seed: report the passes its predictions were made with.
     made_with = tuple(getattr(model, "seeds", seeds)) if "task" in model.inputs else tuple(seeds)
@@ -126,10 +221,11 @@ def evaluate(ds: Dataset, model, *, split: str | None = None, seeds: Sequence[in
 
 
 def save_predictions(ds: Dataset, model, out: Path, *, spec: str | None = None, split: str | None = None,
-                     seeds: Sequence[int] = (0,), overwrite: bool = False, progress: bool = True) -> dict:
+                     seeds: Sequence[int] = (0,), overwrite: bool = False, progress: bool = True,
+                     batch_size: int = 1, runner: Runner | None = None) -> dict:
     """Write ``model``'s prediction of every task of ``split`` to the prediction folder ``out`` (one ``.npy`` per task
     id, replaced atomically, and ``affviz-predictions.json``). A stopped run continues where it stopped when run again
-    with the same model and seeds. Returns the manifest."""
+    with the same model and seeds. ``batch_size`` and ``runner``: as :func:`run_tasks`. Returns the manifest."""
     import datetime
     import json
 
@@ -163,6 +259,7 @@ def save_predictions(ds: Dataset, model, out: Path, *, spec: str | None = None, 
     tasks = [t for t in ds.tasks(split) if t.id not in done]
     skipped, written = [], len(done)
     for task, _sample, pred, reason in run_tasks(ds, model, tasks, seeds=seeds, progress=progress,
+                                                 batch_size=batch_size, runner=runner,
                                                  desc=f"{model.name} -> {out.name}"):
         if reason is not None:
             skipped.append({"task": task.id, "reason": reason})
@@ -339,7 +436,8 @@ class NoiseSweep:
 
 
 def noise_sweep(ds: Dataset, models: Sequence, *, split: str | None, seeds: Sequence[int] = (0,),
-                rhos: Sequence[float] = NOISE_RHOS, offset: float = 0.1, progress: bool = True) -> NoiseSweep:
+                rhos: Sequence[float] = NOISE_RHOS, offset: float = 0.1, progress: bool = True,
+                batch_size: int = 1, runner: Runner | None = None) -> NoiseSweep:
     """QueryMe's robustness protocol: evaluate every model at each rho on the same perturbed clouds."""
     for rho in rhos:
         if not 0.0 <= rho <= 1.0:
@@ -351,6 +449,7 @@ def noise_sweep(ds: Dataset, models: Sequence, *, split: str | None, seeds: Sequ
                               fix="give the model itself to --noise-sweep")
         results[model.name] = [
             evaluate(ds, model, split=split, seeds=seeds, progress=progress, desc=f"{model.name} rho={rho:.2f}",
+                     batch_size=batch_size, runner=runner,
                      points_of=lambda task, pts, rho=rho: perturb_points(pts, rho, offset, key=task.id))  # type: ignore[misc]  # mypy#15459
             for rho in rhos]
     return NoiseSweep(tuple(rhos), offset, results)

@@ -15,8 +15,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 MODULES = ("store", "pointnet2", "models", "ports", "evaluation", "editing", "viewer", "actionability", "image2d",
-           "highlighter")
+           "highlighter", "scale")
 BENCHMARKS: dict[str, Callable[..., list[Result]]] = {}
+BY_NAME_ONLY = frozenset({"scale"})   # run only when named: it writes ~4 GB of datasets and runs for long
 
 
 @dataclass
@@ -75,7 +76,7 @@ def run(names: list[str], *, as_json: bool = False, quick: bool = False) -> int:
         print(f"benchmarks: {', '.join(BENCHMARKS)}", file=sys.stderr)
         return 0 if names == ["--list"] else 2
     results: list[Result] = []
-    for name in names or list(BENCHMARKS):
+    for name in names or [n for n in BENCHMARKS if n not in BY_NAME_ONLY]:
         print(f"running {name} ...", file=sys.stderr, flush=True)
         results.extend(BENCHMARKS[name](quick=quick))
     by_name = {r.name: r for r in results}

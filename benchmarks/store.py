@@ -5,6 +5,7 @@ import csv
 import pickle
 import shutil
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -15,17 +16,19 @@ AFFS = ["grasp", "contain", "open", "pour", "lift", "move", "support", "sit"]
 CLASSES = ["mug", "bottle", "chair", "door", "knife", "bag", "bowl", "laptop"]
 
 
-def make_laso(root: Path, *, train_entries: int, train_shapes: int, rng: np.random.Generator) -> None:
-    """A LASO-layout folder written with plain pickle (the public release's sizes when asked)."""
+def make_laso(root: Path, *, train_entries: int, train_shapes: int, rng: np.random.Generator,
+              eval_sizes: dict[str, tuple[int, int]] | None = None) -> None:
+    """A LASO-layout folder written with plain pickle (the public release's sizes when asked). ``eval_sizes``:
+    (entries, shapes) of val and test (default small)."""
     root.mkdir(parents=True, exist_ok=True)
-    splits = {"train": (train_entries, train_shapes), "val": (60, 25), "test": (120, 50)}
+    splits = {"train": (train_entries, train_shapes), **(eval_sizes or {"val": (60, 25), "test": (120, 50)})}
     for split, (n_entries, n_shapes) in splits.items():
         ids = [f"{split[:2]}{i:030x}" for i in range(n_shapes)]
         objects = {sid: rng.standard_normal((2048, 3)).astype(np.float32) for sid in ids}
         anno = []
         for k in range(n_entries):
-            sid = ids[k % n_shapes]
-            anno.append({"shape_id": sid, "class": CLASSES[hash(sid) % len(CLASSES)],
+            sid = ids[k % n_shapes]   # the class by crc32, not hash(): hash() is salted per process
+            anno.append({"shape_id": sid, "class": CLASSES[zlib.crc32(sid.encode()) % len(CLASSES)],
                          "affordance": AFFS[(k // n_shapes) % len(AFFS)],
                          "mask": rng.random(2048).astype(np.float32)})
         with open(root / f"anno_{split}.pkl", "wb") as f:
@@ -74,7 +77,9 @@ def laso_open(*, quick: bool = False) -> list[Result]:
 
 @benchmark("laso-write")
 def laso_write(*, quick: bool = False) -> list[Result]:
-    """Writing back anno_train.pkl after one edit vs a bare pickle.dump of the same list (target: <= 2x)."""
+    """A save as ``affviz serve`` does it (journal, file rewrite deferred and coalesced), the coalesced rewrite of
+    anno_train.pkl that follows a burst of saves, and the library's default save (rewrite at once), each beside a
+    bare pickle.dump of the same list (target for the rewrite: <= 2x)."""
     from affviz import open_dataset
 
     tmp, root = _laso_fixture(quick)
@@ -82,26 +87,48 @@ def laso_write(*, quick: bool = False) -> list[Result]:
         with open(root / "anno_train.pkl", "rb") as f:
             anno = pickle.load(f)
         ds = open_dataset(root)
-        sid = next(i for i in ds.ids if ds.split_of(i) == "train")
-        aff = next(iter(ds.sample(sid).labels))
+        train = [i for i in ds.ids if ds.split_of(i) == "train"][:8]
+        channels = [(sid, next(iter(ds.sample(sid).labels))) for sid in train]
         rng = np.random.default_rng(1)
+        k = iter(range(10 ** 9))
 
         def bare():
             with open(root / "bare.pkl", "wb") as f:
                 pickle.dump(anno, f, protocol=4)
 
-        def ours():
+        def save():   # one of a burst of saves on different samples, as the page makes them
+            sid, aff = channels[next(k) % len(channels)]
             ds.save_labels(sid, aff, rng.random(2048), author="bench")
 
-        ours()  # the first write also makes the one-time backup; time the steady state
+        def burst_then_rewrite() -> float:
+            for _ in range(len(channels)):
+                save()
+            return timed(ds.flush, repeat=1)[0]
+
+        ds.save_labels(*channels[0], rng.random(2048), author="bench")   # the one-time backup: not steady state
         repeat = 3 if quick else 5
-        base, mine = [], []
+        base, at_once = [], []
+        for _ in range(repeat):   # interleaved, so both see the same machine load
+            base += timed(bare, repeat=1)
+            at_once += timed(save, repeat=1)
+        ds.coalesce_writes(3600.0)   # (the delay never expires here: the benchmark asks for each rewrite)
+        saves = timed(save, repeat=20 if quick else 100, warmup=2)
+        ds.flush()
+        rewrites = []
         for _ in range(repeat):
             base += timed(bare, repeat=1)
-            mine += timed(ours, repeat=1)
+            rewrites.append(burst_then_rewrite())
+        writes = ds.file_writes
         ds.close()
-        return [Result("laso-write/pickle.dump", "ms", base),
-                Result("laso-write/save_labels", "ms", mine, baseline="laso-write/pickle.dump", target="<= 2x",
+        size = (root / "anno_train.pkl").stat().st_size
+        return [Result("laso-write/pickle.dump", "ms", base, extra={"bytes": size}),
+                Result("laso-write/save (page: journal, rewrite deferred)", "ms", saves,
+                       extra={"includes": "journal append (SQLite WAL, synchronous) + scheduling the rewrite"}),
+                Result("laso-write/coalesced rewrite", "ms", rewrites, baseline="laso-write/pickle.dump",
+                       target="<= 2x", extra={"includes": f"{len(channels)} saves' edits, atomic replace with fsync",
+                                              "anno_train.pkl rewrites": writes.get(root / "anno_train.pkl", 0)}),
+                Result("laso-write/save_labels (library default: rewrite at once)", "ms", at_once,
+                       baseline="laso-write/pickle.dump",
                        extra={"includes": "journal append, atomic replace with fsync"})]
     finally:
         shutil.rmtree(tmp)

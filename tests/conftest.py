@@ -67,6 +67,8 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_articulated_dataset.py::test_opening_a_dataset_and_sampling_loads_no_physics",  # 4 s
     "tests/test_default_models.py::test_text_encoder_matches_transformers",  # 5 s
     "tests/test_edit_crash.py::test_sigkill_during_a_burst_of_strokes_loses_no_acknowledged_stroke",  # 4 s
+    "tests/test_edit_crash.py::test_stopping_the_server_writes_its_deferred_saves",  # 5-7 s (a real affviz serve)
+    "tests/test_write_back.py::test_sigkill_in_the_middle_of_a_rewrite_loses_no_acknowledged_save",  # 1.5-3.5 s
     "tests/test_eval.py::test_eval_json_matches_hand_computation",  # 3 s
     "tests/test_eval.py::test_eval_table_prints_auc_and_aiou_times_100",  # 3 s
     "tests/test_eval.py::test_train_command_reaches_the_training_options",  # 3 s
@@ -121,6 +123,12 @@ SLOW: frozenset[str] = frozenset({
     "tests/test_eval_settings.py::test_the_table_is_evaluate_run_on_each_setting",  # 3 s (9 PIADv2 evaluations)
     "tests/test_eval_settings.py::test_piad_has_seen_and_unseen_and_a_mapping_names_the_settings",  # 2.5 s (fixture)
     "tests/test_eval_settings.py::test_noise_sweep_runs_several_models_with_image_and_knowledge",  # 2.5 s (the plot)
+    # batched inference (issue 17): wall seconds on the 2-core machine, quiet (and under a load average of ~12)
+    "tests/test_batching.py::test_default_text_batch_equals_one_by_one",  # 4 s (11 s)
+    "tests/test_batching.py::test_default_image_batch_equals_one_by_one",  # 3 s (8 s)
+    "tests/test_batching.py::test_pointrefer_batch_equals_one_by_one",  # 12 s (full-size fusion, 11 passes)
+    "tests/test_batching.py::test_iagnet_batch_equals_one_by_one",  # 7 s (full-size network, 11 passes)
+    "tests/test_batching.py::test_eval_batch_size_8_prints_the_table_of_batch_size_1",  # 12 s (2 subprocesses)
     # lifting: 8 demo re-renders; a tiny DPT (the transformers import, 9-20 s, lands on whichever runs first)
     "tests/test_lifting.py::test_a_demo_image_lifted_with_its_depth_puts_the_object_pixels_on_its_surface",  # 6 s
     "tests/test_lifting.py::test_a_depth_model_from_a_local_folder_lifts_an_image",  # 12 s (fixture)
@@ -137,6 +145,18 @@ SLOW: frozenset[str] = frozenset({
     # queryme in the page: every test needs the module's checkpoint (13 s wall: a 1-epoch training run), the rest
     # start an App with the model (1-3 s wall each)
     "tests/test_queryme_page.py",
+    # the dataset metrics kept on disk: the file's first test imports the model registry (4 s wall)
+    "tests/test_metrics_cache.py::test_a_restarted_server_reuses_every_row_and_scores_nothing",
+    # --ray on a local Ray cluster: each test starts workers that load default-text (11-34 s wall, 80 under load)
+    "tests/test_ray.py",
+    # bench scale's builders at a tiny size: the PIAD case writes and parses 30 text files, the 1M-point native
+    # case 24 MB (6 s / 5 s wall); the cache test builds PIAD (3 s wall)
+    "tests/test_bench_scale.py::test_a_built_dataset_opens_in_its_real_layout_with_the_asked_counts_and_no_problem",
+    "tests/test_bench_scale.py::test_the_second_build_is_the_cached_folder_untouched",
+    "tests/test_bench_scale.py::test_two_builds_write_the_same_bytes",   # 1M-point case: 48 MB written (2-5 s wall)
+    # the fast PIAD parser against loadtxt: 12 random full-size files; every point file of two fixtures (6 s wall)
+    "tests/test_piad_parser.py::test_random_files_equal_loadtxt",
+    "tests/test_piad_parser.py::test_the_fixtures_point_files_read_fast",
 })
 
 

@@ -9,7 +9,9 @@ Protocol on stdout, one line each, flushed:
 - ``op <n> <sample> <affordance> <sha>`` before operation ``n`` is journaled (``sha``: SHA-256 of the float32
   values it will leave),
 - ``ack <n>`` once ``end_stroke`` (or ``save``) has returned, i.e. the draft (or the saved edit) is on disk,
-- ``save <n>`` before a save and ``op``/``ack`` for it like a stroke (a save leaves the same values).
+- ``save <n>`` before a save and ``op``/``ack`` for it like a stroke (a save leaves the same values),
+- ``idle`` once ``--saves`` saves have been acknowledged: the burst stops there, the server keeps running (its
+  saves' file rewrites may still be deferred: ``--write-delay`` is passed to ``affviz serve``).
 
 ``tests/test_edit_crash.py`` kills this process with SIGKILL in the middle and checks that every acknowledged
 operation survived.
@@ -30,7 +32,7 @@ def sha(values: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(values, dtype="<f4").tobytes()).hexdigest()[:16]
 
 
-def drive(app, *, seed: int) -> None:
+def drive(app, *, seed: int, saves: int | None = None) -> None:
     from affviz.app.edit_controller import EditController
     from affviz.app.panes import normalise
 
@@ -38,9 +40,9 @@ def drive(app, *, seed: int) -> None:
     rng = np.random.default_rng(seed)
     ctl = EditController(ds, key=KEY, author="driver")
     channels = [(s.id, a) for s in ds[:4] for a in sorted(s.labels)[:2]]
-    n = 0
+    n = saved = 0
     out = sys.stdout
-    while True:
+    while saves is None or saved < saves:
         sid, aff = channels[rng.integers(len(channels))]
         sample = ds.sample(sid)
         if ctl.dirty:   # leaving a channel with unsaved edits keeps its draft (as a closed browser tab would)
@@ -56,6 +58,9 @@ def drive(app, *, seed: int) -> None:
                 print(f"op {n} {sid} {aff} {sha(ctl.values)}", file=out, flush=True)
                 ctl.save(note=f"op {n}")
                 print(f"ack {n}", file=out, flush=True)
+                saved += 1
+                if saved == saves:
+                    break
                 continue
             # The stroke is computed first (so its result is known), then replayed through the controller.
             ctl.begin_stroke("brush-set")
@@ -65,12 +70,15 @@ def drive(app, *, seed: int) -> None:
             print(f"op {n} {sid} {aff} {sha(ctl.values)}", file=out, flush=True)
             ctl.end_stroke()
             print(f"ack {n}", file=out, flush=True)
+    print("idle", file=out, flush=True)
 
 
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("dataset")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--saves", type=int, default=None, help="stop the burst after this many saves")
+    p.add_argument("--write-delay", default=None, help="passed to affviz serve")
     args = p.parse_args()
 
     import affviz.app.server as server
@@ -80,12 +88,13 @@ def main() -> int:
 
     def start_server(app, **kw):  # the real server, then the burst from a thread of the same process
         result = real_start(app, **kw)
-        threading.Thread(target=drive, args=(app,), kwargs={"seed": args.seed}, name="crash-driver",
-                         daemon=True).start()
+        threading.Thread(target=drive, args=(app,), kwargs={"seed": args.seed, "saves": args.saves},
+                         name="crash-driver", daemon=True).start()
         return result
 
     server.start_server = start_server
-    return affviz_main(["serve", args.dataset, "--port", "0", "--model", "tests.plugin_models:height"])
+    delay = ["--write-delay", args.write_delay] if args.write_delay is not None else []
+    return affviz_main(["serve", args.dataset, "--port", "0", "--model", "tests.plugin_models:height", *delay])
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ then through the same controller the browser's Edit panel uses, printing ``op``/
 process must find, for every channel it touched, the values of its last acknowledged operation — as this session's
 draft or, when there is no draft, as the saved labels — or those of the one operation in flight (journaled but not
 yet acknowledged when the kill came). Every dataset file must still load with plain pickle, and hold what the
-reopened dataset says once its journal is replayed.
+reopened dataset says once its journal is replayed. ``affviz serve`` defers and coalesces file rewrites
+(``Dataset.coalesce_writes``), so the kill also lands between saves' acknowledgements and their rewrites; stopping
+the server (SIGTERM, Ctrl+C) writes what it deferred.
 """
 import os
 import pickle
@@ -116,3 +118,56 @@ def test_sigkill_during_a_burst_of_strokes_loses_no_acknowledged_stroke(tmp_path
             anno = pickle.load(f)
         mask = next(e["mask"] for e in anno if e["shape_id"] == shape and e["affordance"] == aff)
         np.testing.assert_array_equal(np.asarray(mask, dtype=np.float32), values)
+
+
+def saved_states(lines: list[str]) -> dict[tuple[str, str], str]:
+    """Per channel: sha of its last acknowledged save."""
+    saves = {int(ln.split()[1]) for ln in lines if ln.startswith("save ")}
+    acked = {int(ln.split()[1]) for ln in lines if ln.startswith("ack ")}
+    out = {}
+    for ln in lines:
+        parts = ln.split()
+        if parts[:1] == ["op"] and int(parts[1]) in saves and int(parts[1]) in acked:
+            out[(parts[2], parts[3])] = parts[4]
+    return out
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_stopping_the_server_writes_its_deferred_saves(tmp_path, how):
+    """``affviz serve`` defers file rewrites (here far beyond the test): a SIGTERM or Ctrl+C (SIGINT) writes them
+    before it exits — the files alone hold every acknowledged save, with no pending edit left in the journal."""
+    root = tmp_path / "laso"
+    fx_laso.make_laso(root)
+    before = {p.name: p.read_bytes() for p in root.glob("*.pkl")}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    proc = subprocess.Popen([sys.executable, "-m", "tests.edit_crash_driver", str(root), "--seed", "3", "--saves",
+                             "4", "--write-delay", str(HANG_S)], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    try:
+        for line in proc.stdout:
+            lines.append(line.rstrip("\n"))
+            if line.startswith("idle"):
+                break
+        assert lines and lines[-1] == "idle", "\n".join(lines[-40:])
+        # Acknowledged, journaled, and not yet in the files: the rewrite waits for its delay.
+        assert {p.name: p.read_bytes() for p in root.glob("*.pkl")} == before
+        proc.send_signal(how)
+        rest, _ = proc.communicate(timeout=HANG_S)
+        lines += rest.splitlines()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, "\n".join(lines[-40:])
+    assert lines[-1] == "affviz: stopped"
+    states = saved_states(lines)
+    assert len([ln for ln in lines if ln.startswith("save ")]) == 4 and states
+    with affviz.open_dataset(root) as ds:
+        assert ds.unsaved == []
+    for (sid, aff), h in states.items():
+        split, shape = sid.split("/")
+        with open(root / f"anno_{split}.pkl", "rb") as f:
+            anno = pickle.load(f)
+        mask = next(e["mask"] for e in anno if e["shape_id"] == shape and e["affordance"] == aff)
+        assert sha(np.asarray(mask, dtype=np.float32)) == h, (sid, aff)

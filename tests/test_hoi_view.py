@@ -280,10 +280,12 @@ def test_an_image_without_depth_says_why_in_the_page_and_the_server_keeps_servin
         tab.executor.submit(lambda: (setattr(tab, "index", tab.ids.index(s)), tab._go())).result(HANG_S)
     index = next(i for i, info in enumerate(tab.ask._image_list) if info.path == no_depth)
     page.pick_image(index)
-    until(lambda: hoi.status.content.startswith("⚠"), page.client, "the failure said")
+    # the line under the toggle is set as the pane's views are made, the pane's caption when they are drawn
+    until(lambda: hoi.status.content.startswith("⚠") and tab.panes._views[HOI_KEY].caption.startswith("⚠"),
+          page.client, "the failure said")
     assert "cannot lift" in hoi.status.content and "depth" in hoi.status.content
     assert not hoi.nodes and not [n for n in page.hoi_nodes() if n.endswith(("cloud", "anchors"))]
-    assert tab.panes._views[HOI_KEY].caption.startswith("⚠") and LIFTING not in hoi.status.content
+    assert LIFTING not in hoi.status.content
     until(lambda: any(t == "Cannot show the 3D interaction" for t, _ in page.client.notifications()), page.client,
           "the message")
     # still serving: another image with depth draws again

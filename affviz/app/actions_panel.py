@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 MODELS = {"maal": "MAAL", "where2act-critic": "Where2Act critic", "random-actions": "random actions"}
 K_DEFAULT, K_MAX = 8, 20
 FPS = 20.0
+SIMS_KEPT = 4             # objects whose physics (ArticulationSim) a tab keeps loaded: back and forth stays instant
 TRACE_EVERY = 10          # physics steps per frame (1/500 s each): half real speed, a push of 400 steps in 2 s
 GLYPH = 0.36              # a gripper glyph's length in the panes' units (the object's radius is 1)
 GLYPH_WIDTH = 4.0         # its lines, in screen pixels (the chosen one twice as wide)
@@ -122,7 +123,7 @@ class ActionsPanel:
         self.proposals: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # directions, ups, likelihoods
         self._at: np.ndarray | None = None                # that point, object frame, at the pose they were made at
         self._glyphs: list = []
-        self._sims: dict[str, Any] = {}                   # object folder → its ArticulationSim (loaded once)
+        self._sims: dict[str, Any] = {}                   # object folder → its ArticulationSim (SIMS_KEPT newest)
         self.last_outcome: str = ""
         self.folder = gui.add_folder("Actions", visible=False)
         with self.folder:
@@ -405,6 +406,8 @@ class ActionsPanel:
             from affviz.articulated.sim import ArticulationSim
 
             self._sims[key] = ArticulationSim(art.obj)
+            while len(self._sims) > SIMS_KEPT:   # dicts keep insertion order: the oldest object goes
+                self._sims.pop(next(iter(self._sims)))
         return self._sims[key]
 
     def _try(self, version: int) -> None:

@@ -386,6 +386,7 @@ class EditPanel:
     def _after_show(self) -> None:
         if self.host.sample is None:
             return
+        self.saving.sample_shown()      # a sample switch: the deferred file rewrites go now
         if self.enabled:
             try:
                 self._open_current()

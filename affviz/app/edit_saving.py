@@ -115,6 +115,12 @@ class EditSaving:
             then()
         return True
 
+    def sample_shown(self) -> None:
+        """On the executor, when the tab moved to another sample: the saves waiting to be coalesced into the
+        dataset's files are written now, in the background (``Dataset.write_back_soon``; ``affviz serve``
+        defers them, see ``Dataset.coalesce_writes``)."""
+        self.ds.write_back_soon()
+
     def after_write(self, sid: str, aff: str, what: str) -> None:
         """After this tab wrote a channel: refresh this tab's sample and lists, and tell every other tab."""
         self.host.reread_sample(sid)

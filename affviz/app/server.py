@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import socket
 import sys
 import threading
@@ -26,6 +27,7 @@ from affviz.formats.dataset import OUTSIDE
 from affviz.models.base import GroundingModel
 from affviz.models.registry import ModelSpec
 from affviz.paths import DEMO_DATASET
+from affviz.store import WRITE_BACK_DELAY_S
 
 viser_patches.install()   # before any viser server: messages are queued from threads
 
@@ -74,14 +76,18 @@ class ModelSlot:
         self._model: GroundingModel | None = None
         self._error: Exception | None = None
         self._loaded = threading.Event()
+        self.settled = threading.Event()   # (started ones) loaded and handed over: ``on_done`` has returned
         self._lock = threading.Lock()
         self.inputs: frozenset[str] = frozenset()
 
     def start(self, on_done: Callable[[ModelSlot], None]) -> None:
         """Build the model on a thread of its own (weights load there), then call ``on_done(self)`` on it."""
         def load() -> None:
-            self.load()
-            on_done(self)
+            try:
+                self.load()
+                on_done(self)
+            finally:
+                self.settled.set()
 
         threading.Thread(target=load, name=f"affviz-load-{self.name}", daemon=True).start()
 
@@ -97,6 +103,14 @@ class ModelSlot:
             self._error = exc
         finally:
             self._loaded.set()
+
+    def fingerprint(self) -> str:
+        """What identifies this model's weights for the dataset metrics kept on disk (waits for it to load):
+        :func:`affviz.metrics_cache.fingerprint` of its checkpoint or prediction folder."""
+        from affviz.metrics_cache import fingerprint
+
+        self._loaded.wait()
+        return fingerprint(self._model, self.spec)
 
     @property
     def loaded(self) -> bool:
@@ -359,8 +373,8 @@ class App:
     def wait_for_models(self, timeout: float | None = None) -> bool:
         """Wait until every command-line model has loaded (or failed); False if ``timeout`` passed first."""
         deadline = None if timeout is None else time.monotonic() + timeout
-        for slot in self.loading_models():
-            if not slot.wait(None if deadline is None else max(0.0, deadline - time.monotonic())):
+        for slot in self.loading_models():   # (settled: the app keeps it, not just loaded)
+            if not slot.settled.wait(None if deadline is None else max(0.0, deadline - time.monotonic())):
                 return False
         return True
 
@@ -425,6 +439,7 @@ class App:
         but ``source`` is told (its editor queues the redraw on its own executor); ``what`` says how, for a
         message."""
         self.labels_changed()
+        self.tables.labels_changed(sample_id, affordance)   # the dataset metrics of that channel are scored again
         for tab in list(self.tabs.values()):
             editor = getattr(tab, "editor", None)
             if tab is source or editor is None:
@@ -593,16 +608,32 @@ def start_server(app: App, *, host: str = "127.0.0.1", port: int = 8080,
             s.close()
 
     app.follow_journal()
+    threading.Thread(target=_warm_up, args=(app,), name="affviz-warm-up", daemon=True).start()
 
     return server, tabs
 
 
+def _warm_up(app: App) -> None:
+    """After the URL is out: what the first tab would otherwise wait for — viser's icons
+    (:func:`affviz.app.viser_patches.svg_from_icon`), the samples labelled per affordance (every task once), the edit
+    panel's imports (scipy: about 2 s on a busy machine)."""
+    try:
+        viser_patches.svg_from_icon("chevron-left")
+        app.labelled_for(app.affordances[0] if app.affordances else "")
+        import affviz.app.edit_panel  # noqa: F401
+    except Exception as exc:  # noqa: BLE001 — the first tab then does it, and says what fails
+        print(f"affviz: warning: warming up: {exc}", file=sys.stderr)
+
+
 def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_only: bool = False,
           models: list[str] | None = None, token: str | None = None, allow_add_model=(),
-          allow_model_code: bool = False, model_options: Mapping[str, object] | None = None) -> int:
+          allow_model_code: bool = False, model_options: Mapping[str, object] | None = None,
+          write_delay: float | None = None) -> int:
     """``affviz serve``. ``token``: the access token (default ``$AFFVIZ_TOKEN``; made up when bound beyond
     loopback); ``allow_add_model``: folders the page may load checkpoints and prediction folders from;
-    ``allow_model_code``: the page may load ``module:factory`` specs."""
+    ``allow_model_code``: the page may load ``module:factory`` specs; ``write_delay``: seconds a save's file
+    rewrite may wait to be coalesced with the next saves (default ``WRITE_BACK_DELAY_S``; the journal has the
+    edit at once). The deferred rewrites are done on Ctrl+C, SIGTERM and exit."""
     token = token if token is not None else access.token_from_env()
     if token is not None and len(token) < 8:
         raise AffvizError("the access token is too short (fewer than 8 characters)",
@@ -610,10 +641,15 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
     for folder in allow_add_model:
         if not Path(folder).is_dir():
             raise AffvizError("--allow-add-model needs an existing folder", file=folder)
+    if write_delay is not None and not write_delay >= 0:
+        raise AffvizError(f"--write-delay must be a number of seconds >= 0 (got {write_delay})",
+                          fix=f"leave it out for {WRITE_BACK_DELAY_S:g} s, or give 0 to write at once")
     if path is None and not DEMO_DATASET.exists():
         raise AffvizError("the bundled demo dataset is missing", file=DEMO_DATASET,
                           fix="run `affviz build-demo` or give a dataset folder: affviz serve PATH")
     ds = open_dataset(path or DEMO_DATASET)
+    if not read_only:
+        ds.coalesce_writes(WRITE_BACK_DELAY_S if write_delay is None else write_delay)
     panes = starting_panes(ds, models)
     app = App(ds, list(panes.models), read_only=read_only, actionability=panes.actionability,
               page_models=PageModels(allow_add_model, code=allow_model_code), model_options=model_options)
@@ -628,6 +664,10 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
     if app.token and wildcard:
         print(f"affviz: from this machine: http://localhost:{port}{query}", flush=True)
     stop = threading.Event()
+    try:   # SIGTERM (a service manager, `kill`) stops like Ctrl+C: the deferred rewrites are done first
+        signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    except ValueError:   # not the main thread (a test runs serve in a thread): only Ctrl+C / exit then
+        pass
     try:
         while not stop.wait(1.0):
             pass
@@ -635,5 +675,6 @@ def serve(path: Path | None, *, host: str = "127.0.0.1", port: int = 8080, read_
         pass
     finally:
         server.stop()
+        ds.close()   # writes the deferred rewrites (a failure is reported: the edits stay in the journal)
         print("affviz: stopped", flush=True)
     return 0

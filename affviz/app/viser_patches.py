@@ -1,4 +1,12 @@
-"""One fix to viser 1.1, installed when :mod:`affviz.app.server` is imported: a message queued from a thread.
+"""Two fixes to viser 1.1, installed when :mod:`affviz.app.server` is imported: a message queued from a thread, and
+the icons read once.
+
+Icons: viser's ``svg_from_icon`` opens its 4,000-icon zip file anew for each icon it has not cached (reading the
+whole central directory: 0.1-0.3 s each on a busy machine), and a tab's panel has some 18 icons, so the first tab
+took seconds longer to show its first sample. :func:`svg_from_icon` keeps the zip open and every icon read (a few
+kilobytes each; at most the icons the panel uses).
+
+Threads:
 
 viser's ``AsyncMessageBuffer.push`` calls ``message_event.set()`` on whatever thread queues a message (so that
 ``is_set()`` is true at once) and then wakes the event loop with ``call_soon_threadsafe(message_event.set)``. The
@@ -11,11 +19,14 @@ flag; the waiters are woken by the loop-side call that viser always makes after 
 from __future__ import annotations
 
 import asyncio
+import functools
+import threading
+import zipfile
 from typing import Any
 
 from viser.infra._async_message_buffer import AsyncMessageBuffer
 
-__all__ = ["LoopWakeEvent", "install"]
+__all__ = ["LoopWakeEvent", "install", "svg_from_icon"]
 
 
 class LoopWakeEvent(asyncio.Event):
@@ -36,8 +47,36 @@ class LoopWakeEvent(asyncio.Event):
                 waiter.set_result(True)
 
 
+_icons_zip: zipfile.ZipFile | None = None
+_icons_lock = threading.Lock()
+
+
+@functools.cache   # bounded by viser's icon set; a tab uses about 20
+def svg_from_icon(icon_name: str) -> str:
+    """viser's icon ``icon_name`` as an ``<svg>`` string, from its zip opened once per process."""
+    global _icons_zip
+    from viser import _icons
+
+    with _icons_lock:
+        if _icons_zip is None:
+            _icons_zip = zipfile.ZipFile(_icons.ICONS_DIR / "tabler-icons.zip")
+        return _icons_zip.read(f"{icon_name}.svg").decode("utf-8")
+
+
+def _install_icons() -> None:
+    import viser._gui_api
+    import viser._gui_handles
+    import viser._icons
+
+    for module in (viser._icons, viser._gui_api, viser._gui_handles):
+        if getattr(module, "svg_from_icon", None) is not svg_from_icon:
+            module.svg_from_icon = svg_from_icon  # type: ignore[attr-defined]
+
+
 def install() -> None:
-    """Give every message buffer viser creates from now on a :class:`LoopWakeEvent` (idempotent)."""
+    """Give every message buffer viser creates from now on a :class:`LoopWakeEvent`, and read its icons once
+    (idempotent)."""
+    _install_icons()
     init = AsyncMessageBuffer.__init__
     if getattr(init, "_affviz_patched", False):
         return

@@ -1,4 +1,11 @@
-"""``Dataset``: the one API over every format — indexing, tasks, and the single write path ``save_labels``."""
+"""``Dataset``: the one API over every format — indexing, tasks, and the single write path ``save_labels``.
+
+Writing has two speeds. By default ``save_labels`` journals the edit and rewrites the format's file before it returns
+(a script sees its change in the files at once). ``coalesce_writes(delay)`` — what ``affviz serve`` turns on — keeps
+the journal write synchronous (durable when the save returns) and hands the file rewrite to one
+:class:`~affviz.store.writeback.WriteBack`: written within ``delay`` seconds, on ``write_back_soon()`` (the viewer's
+sample switch), on ``flush()`` and on ``close()`` / exit, several saves of one file costing one rewrite.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -13,9 +20,10 @@ import numpy as np
 from affviz.core.arrays import label_problem
 from affviz.core.errors import (AffvizError, LabelError, Problem, ReadOnlyError, UnknownAffordanceError,
                                 UnknownSampleError, WriteError)
+from affviz.core.metrics import POSITIVE
 from affviz.core.sample import Sample, Task
 from affviz.formats.base import Backend
-from affviz.store import PENDING, WRITTEN, Draft, Edit, Store
+from affviz.store import PENDING, WRITE_BACK_DELAY_S, WRITTEN, Draft, Edit, Store, WriteBack
 
 _CACHE_SIZE = 64
 _FILE_VALUES_SIZE = 256   # samples whose label values as the files held them are kept (to see outside changes)
@@ -40,6 +48,11 @@ def _kept(exc: AffvizError) -> AffvizError:
             "`affviz journal DATASET --drop-pending` sets the edit aside"
     return type(exc)(exc.problem + "; the edit is kept in the journal and written by the next save", file=exc.file,
                      entry=exc.entry, fix=fix)
+
+
+def _labelled(values: np.ndarray | None) -> bool:
+    """Whether a channel makes a task: a point at or above the field's positive threshold."""
+    return values is not None and bool(np.any(values >= POSITIVE))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -79,6 +92,7 @@ class Dataset(Sequence):
         self._files: dict[str, list[Path]] = {}
         self._marks: dict[Path, tuple | None] = {}
         self._file_values: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._write_back: WriteBack | None = None         # set by coalesce_writes: file rewrites deferred
         self._mark_all()
         if self._store.journal_error is not None:
             backend.problems.append(Problem(self._store.journal_error.problem, file=self._store.journal_error.file,
@@ -311,7 +325,9 @@ class Dataset(Sequence):
         """Replace one sample's soft labels for one affordance.
 
         ``values`` (N,) numbers in [0, 1], N = the sample's number of points. The edit is in the journal (durable)
-        before anything else happens; with ``write`` (the default) the dataset file is then rewritten atomically.
+        before anything else happens; with ``write`` (the default) the dataset file is then rewritten atomically —
+        before this returns, or, after ``coalesce_writes``, later and coalesced with other saves (``write=False``:
+        journaled only, written by the next ``flush()``).
         Raises LabelError / UnknownAffordanceError / ReadOnlyError before anything is written, and WriteError if
         the file could not be rewritten (the edit then stays in the journal and is written by ``flush()``).
         ``expected_version`` (from ``label_version``): refuse with ConflictError if someone saved since.
@@ -331,13 +347,18 @@ class Dataset(Sequence):
         with self._lock:
             journal = self._store.ensure_journal()
             # Check, before and append are one journal transaction: another process cannot save in between.
-            edit = journal.append(sample_id, aff, self.sample(sample_id).labels.get(aff), arr, author=author,
+            before = self.sample(sample_id).labels.get(aff)
+            edit = journal.append(sample_id, aff, before, arr, author=author,
                                   note=note, tool=tool, reverts=reverts, expected_version=expected_version,
                                   conflict_file=self.root)
             self._mine.add(edit.id)
             edit = dataclasses.replace(edit, version=journal.version_of(edit.id))
         if write:
-            self._flush(key=(sample_id, aff))
+            # A save that makes the channel labelled or unlabelled changes the tasks, which the formats that derive
+            # them from the labels (the native format, for one) read from the files: written at once. Others may wait.
+            retasks = _labelled(before) != _labelled(arr)
+            if retasks or self._write_back is None or not self._write_back.schedule():
+                self._flush(key=(sample_id, aff))
         return edit
 
     def _check_write(self, sample_id: str, aff: str) -> None:
@@ -359,8 +380,57 @@ class Dataset(Sequence):
         return [k for k in journal.pending() if k[0] in self._index] if journal is not None else []
 
     def flush(self) -> None:
-        """Write every journaled edit not yet in the dataset files (one rewrite per file)."""
-        self._flush(key=None)
+        """Write every journaled edit not yet in the dataset files (one rewrite per file), now, in this thread —
+        after the deferred rewrite in flight, if any; a deferred one not begun yet is done by this one."""
+        if self._write_back is not None:
+            self._write_back.now()
+        else:
+            self._flush(key=None)
+
+    # --- deferred, coalesced write-back ----------------------------------------------------------------------
+    def coalesce_writes(self, delay: float | None = WRITE_BACK_DELAY_S, *,
+                        on_error: Callable[[BaseException], None] | None = None) -> None:
+        """From now on ``save_labels(write=True)`` (and revert / restore) returns once the edit is journaled —
+        durable — and the files are rewritten later, coalesced: within ``delay`` seconds of the first unwritten
+        save, or at ``write_back_soon()``, ``flush()``, ``close()`` or interpreter exit, one rewrite per file for
+        any number of saves, never two at once. ``on_error`` gets what a deferred rewrite raised (default: a
+        warning on stderr; the edits stay pending). Edits left pending by an earlier process are written within
+        ``delay`` too. ``delay`` None: back to rewriting at every save (what is deferred is written first)."""
+        old = self._write_back
+        if old is not None:
+            self._write_back = None
+            old.close()
+        if delay is None:
+            return
+        self._write_back = WriteBack(lambda: self._flush(key=None), delay=delay, on_error=on_error,
+                                     name=f"affviz-write-back {self.root.name}")
+        if self.unsaved:
+            self._write_back.schedule()
+
+    @property
+    def write_delay(self) -> float | None:
+        """The bound on deferred rewrites (``coalesce_writes``), in seconds; None: every save rewrites at once."""
+        return self._write_back.delay if self._write_back is not None else None
+
+    @property
+    def write_back(self) -> WriteBack | None:
+        """The deferred write-back (``coalesce_writes``; None: every save rewrites at once)."""
+        return self._write_back
+
+    @property
+    def file_writes(self) -> dict[Path, int]:
+        """How many times this object has replaced each dataset file (a rewrite of a file is one replacement)."""
+        return dict(self._store.replaced)
+
+    def write_back_soon(self) -> None:
+        """Start the deferred rewrite now, in the background (no-op when nothing waits or writes are not deferred):
+        the viewer calls it when the user moves to another sample."""
+        if self._write_back is not None:
+            self._write_back.soon()
+
+    def wait_written(self, timeout: float | None = None) -> bool:
+        """Wait until no deferred rewrite is waiting or in flight; False if ``timeout`` passed first."""
+        return self._write_back.wait(timeout) if self._write_back is not None else True
 
     def _flush(self, *, key: tuple[str, str] | None) -> None:
         """Under the write lock: re-read the files if another process wrote them since, then write each pending
@@ -582,6 +652,14 @@ class Dataset(Sequence):
         return journal.discard_draft(session, sample_id, self.resolve_affordance(affordance))
 
     def close(self) -> None:
+        """Write what is deferred (``coalesce_writes``; a failure is reported, the edits stay in the journal) and
+        close the journal."""
+        wb, self._write_back = self._write_back, None
+        if wb is not None:
+            try:
+                wb.close()
+            except Exception as exc:  # noqa: BLE001 — closing must not lose the close: the edits are journaled
+                wb.on_error(exc)
         self._store.close()
 
     def __enter__(self) -> Dataset:

@@ -9,7 +9,10 @@ tolerantly (see ``PathResolver``).
   file name split on ``_`` (``Point_Train_Bag_3.txt`` -> ``Bag``), so opening never parses a point file; they are
   parsed in ``read_sample``. Labels: all 17 score columns, canonical names.
 - A point txt has 2048 lines ``shape_id class x y z s0 .. s16`` (space separated, trailing space); the scores are
-  in ``COLUMNS`` order. Writing rewrites only the edited columns' tokens; every other byte stays as it was.
+  in ``COLUMNS`` order. ``parse_points`` reads one at numpy's C speed (the same ``shape_id class`` on every line is
+  cut with one ``bytes.replace``, the rest goes to ``np.loadtxt``); a file it does not vouch for is read token by
+  token, which gives the same values or names the bad line. Writing rewrites only the edited columns' tokens; every
+  other byte stays as it was.
 - An **image** line gives affordance = token -2 and object = token -3 of its name split on ``_``; its boxes come
   from the LabelMe json on the same line of ``Box_*.txt`` (read when first used: each json embeds the whole image).
 - **Tasks.** test: line i of Img <-> Box <-> Point, id ``"test/{i}"`` (the official pairing). train: the reference
@@ -23,6 +26,7 @@ label check, writable paths), path resolution, LabelMe boxes and lazily boxed im
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -111,6 +115,10 @@ class PairedBackend(Backend):
         return FormatError(message, file=file, entry=entry, fix=fix)
 
     def sample_id(self, path: Path) -> str:
+        name, root = str(path), str(self.root)
+        rest = name[len(root) + 1:]
+        if os.sep == "/" and root != "." and name.startswith(root + "/") and ".." not in rest.split("/"):
+            return rest   # what the resolver joined under the root: already relative, normalised and posix
         return Path(os.path.relpath(path, self.root)).as_posix()
 
     def read_list(self, path: Path) -> list[str] | None:
@@ -356,18 +364,32 @@ class PiadBackend(PairedBackend):
         except OSError as exc:
             raise self.fail(f"cannot read the point file ({exc.strerror or exc})", file=path) from None
         values, shape_id, stored_class = self._parse(data, path)
-        points = values[:, :3].astype(np.float32)
+        points = np.ascontiguousarray(values[:, :3])
         check_finite(self, points, path, lambda i: f"line {i + 1}")
-        scores = values[:, 3:].astype(np.float32)
-        labels = {aff: scores[:, j].copy() for j, aff in enumerate(self.affordances)
-                  if self.soft_labels(scores[:, j], name=f"{COLUMNS[j]!r} column", unit="scores", path=path,
-                                      where=lambda i: f"line {i + 1}", fix="scores are soft labels in [0, 1]")}
+        columns = np.ascontiguousarray(values[:, 3:].T)    # one score column per row: each label is contiguous
+        # All 17 columns checked at once; only one that fails goes through soft_labels, which records why.
+        sound = (np.isfinite(columns) & (columns >= 0) & (columns <= 1)).all(axis=1)
+        labels = {aff: columns[j] for j, aff in enumerate(self.affordances)
+                  if sound[j] or self.soft_labels(columns[j], name=f"{COLUMNS[j]!r} column", unit="scores",
+                                                  path=path, where=lambda i: f"line {i + 1}",
+                                                  fix="scores are soft labels in [0, 1]")}
         split, cls = self._split[sample_id], self._class[sample_id]
         return Sample(id=sample_id, object_class=cls, split=split, points=points, labels=labels,
                       images=list(self._class_images.get((split, cls), [])),
                       meta={"shape_id": shape_id, "stored_class": stored_class, "file": str(path)})
 
     def _parse(self, data: bytes, path: Path) -> tuple[np.ndarray, str, str]:
+        """(values (2048, 20) float32: x y z and the scores; shape id; stored class) of a point file's bytes.
+
+        ``parse_points`` reads every well-formed file at numpy's C speed; anything it does not vouch for goes through
+        ``_parse_exact``, token by token, which names the first bad line (or returns the same values, for the rare
+        spelling only Python's ``float`` accepts, such as ``1_0``)."""
+        fast = parse_points(data)
+        if fast is not None:
+            return fast
+        return self._parse_exact(data, path)
+
+    def _parse_exact(self, data: bytes, path: Path) -> tuple[np.ndarray, str, str]:
         lines = data.splitlines()
         while lines and not lines[-1].strip():
             lines.pop()
@@ -385,7 +407,7 @@ class PiadBackend(PairedBackend):
             except ValueError:
                 raise self.fail("has a value that is not a number", file=path, entry=f"line {i + 1}") from None
         first = lines[0].split()
-        return values, first[0].decode("utf-8", "replace"), first[1].decode("utf-8", "replace")
+        return values.astype(np.float32), first[0].decode("utf-8", "replace"), first[1].decode("utf-8", "replace")
 
     # --- writing --------------------------------------------------------------------------------------------
     def check_writable(self, sample_id: str, affordance: str) -> None:
@@ -443,6 +465,53 @@ def rewrite_columns(data: bytes, columns: dict[int, np.ndarray], *, file: Path) 
         raise FormatError(f"changed since it was opened: it has {row} point lines, the labels have {n}", file=file,
                           fix="re-open the dataset and save again")
     return b"".join(out)
+
+
+# --- reading point files fast --------------------------------------------------------------------------------------
+# Bytes numpy's text reader takes for spaces where ``bytes.split`` does not (file/group/record/unit separators; NEL
+# and NBSP are outside ASCII): a file holding one is read the exact way, so both ways always see the same tokens.
+_READER_ONLY_SPACES = (b"\x1c", b"\x1d", b"\x1e", b"\x1f")
+_SPACE = rb"[ \t\x0b\x0c]"
+_WHITESPACE = b" \t\n\x0b\x0c"   # what bytes.strip strips (\r is gone by then)
+_HEAD = re.compile(rb"%s*[^ \t\n\x0b\x0c]+%s+[^ \t\n\x0b\x0c]+%s+" % (_SPACE, _SPACE, _SPACE))   # shape id, class
+
+
+def parse_points(data: bytes) -> tuple[np.ndarray, str, str] | None:
+    """(values (2048, 20) float32: x y z and the 17 scores; shape id; class) of a PIAD point file, read at numpy's C
+    speed — or None where this cannot vouch for the file, and the caller reads it token by token (which names the
+    bad line, or reads the rare spelling only Python's ``float`` takes, e.g. ``1_0``).
+
+    The values equal ``np.loadtxt(file, usecols=range(2, 22)).astype(np.float32)`` and ``float()`` of each token:
+    any run of spaces / tabs, leading spaces, trailing spaces, CRLF or CR line ends, trailing blank lines, exponents.
+    The release writes one shape per file, so every line starts with the same ``shape_id class`` bytes: they are cut
+    from every line (one ``bytes.replace``) and the 20 numeric columns go to ``np.loadtxt``, which refuses a ragged
+    row or a token that is not a number. A file whose lines start differently is left to the exact reader.
+    """
+    if not data.isascii() or any(c in data for c in _READER_ONLY_SPACES):
+        return None
+    if b"\r" in data:                       # CRLF or CR line ends, split as bytes.splitlines splits them
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    end = len(data)
+    while end and data[end - 1] in _WHITESPACE:   # trailing blank lines (and the last line's trailing spaces)
+        end -= 1
+    if data.count(b"\n", 0, end) != NUM_POINTS - 1:
+        return None
+    head = _HEAD.match(data)
+    if head is None:
+        return None
+    prefix = head.group()
+    numbers = data.replace(b"\n" + prefix, b"\n")
+    if len(data) - len(numbers) != (NUM_POINTS - 1) * len(prefix):   # a line that starts otherwise
+        return None
+    numbers = numbers[len(prefix):]
+    try:   # skips blank lines, so a blank line in the middle shows as a missing row
+        values = np.loadtxt(io.BytesIO(numbers), dtype=np.float32, comments=None, ndmin=2)
+    except ValueError:
+        return None
+    if values.shape != (NUM_POINTS, _TOKENS - 2):
+        return None
+    shape_id, cls = prefix.split()
+    return values, shape_id.decode("ascii"), cls.decode("ascii")
 
 
 # --- helpers shared with PIADv2 ------------------------------------------------------------------------------------
@@ -509,36 +578,58 @@ class PathResolver:
     def __init__(self, root: Path, list_dir: Path):
         self.root, self.list_dir = root, list_dir
         self._order = list(range(5))
+        # Candidates are joined as strings and only the one found becomes a Path: the lists of the full releases
+        # name tens of thousands of files, and pathlib's parsing was most of the time to open them.
+        self._bases = [str(root), str(list_dir), str(list_dir.parent.parent), str(list_dir.parent), str(list_dir)]
+        self._listed: dict[str, frozenset[str]] = {}   # folder -> the names of the files in it, read once
 
-    def _candidate(self, strategy: int, p: PurePosixPath) -> Path | None:
-        parts = p.parts
-        if strategy == 0:
-            return self.root / p
-        if strategy == 1:
-            return self.list_dir / p
-        if strategy == 2:
-            return self.list_dir.parent.parent / p
+    def listed(self, path: str) -> bool:
+        """Whether the folder of ``path`` holds a file of that exact name: one ``scandir`` per folder instead of a
+        ``stat`` per entry (the release keeps thousands of files in each of a few hundred folders)."""
+        folder, name = os.path.split(path)
+        names = self._listed.get(folder)
+        if names is None:
+            try:
+                with os.scandir(folder or ".") as it:
+                    names = frozenset(e.name for e in it if e.is_file())
+            except OSError:
+                names = frozenset()
+            self._listed[folder] = names
+        return name in names
+
+    def _is_file(self, path: str) -> bool:
+        # A name the listing lacks is stat'ed too: a case-insensitive file system finds it under another spelling.
+        return self.listed(path) or os.path.isfile(path)
+
+    def _candidate(self, strategy: int, parts: list[str]) -> str | None:
+        if strategy <= 2:
+            return os.path.join(self._bases[strategy], *parts)
         if strategy == 3 and len(parts) > 1 and parts[0] == "Data":
-            return self.list_dir.parent.joinpath(*parts[1:])
+            return os.path.join(self._bases[3], *parts[1:])
         if strategy == 4 and len(parts) > 2 and parts[0] == "Data":
-            return self.list_dir.joinpath(*parts[2:])
+            return os.path.join(self._bases[4], *parts[2:])
         return None
 
     def resolve(self, entry: str) -> Path | None:
-        p = PurePosixPath(entry.replace("\\", "/"))
-        if p.is_absolute():
-            return Path(p) if Path(p).is_file() else None
+        rel = entry.replace("\\", "/")
+        if rel.startswith("/"):
+            return Path(rel) if self._is_file(rel) else None
+        parts = [part for part in rel.split("/") if part and part != "."]   # as PurePosixPath reads it
+        if not parts:
+            return None
         for k, strategy in enumerate(self._order):
-            path = self._candidate(strategy, p)
-            if path is not None and path.is_file():
+            path = self._candidate(strategy, parts)
+            if path is not None and self._is_file(path):
                 if k:
                     self._order.insert(0, self._order.pop(k))
-                return path
+                return Path(path)
         return None
 
 
 def check_finite(backend: PairedBackend, points: np.ndarray, path: Path, where: Callable[[int], str]) -> None:
     """Raise (and record) a FormatError naming (``where(i)``) the first point with a NaN or infinite coordinate."""
+    if np.isfinite(points).all():   # nearly always: one reduction, no per-point pass
+        return
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise backend.fail(f"{int(bad.sum())} of {len(points)} points have NaN or infinite coordinates; the sample "

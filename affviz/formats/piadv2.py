@@ -19,6 +19,8 @@
 """
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -50,6 +52,11 @@ OBJECTS = ("Bag", "Microphone", "Toothbrush", "TrashCan", "Bicycle", "Guitar", "
            "Motorcycle", "StorageFurniture", "Fork", "Broom", "Skateboard", "Tennisracket", "Laptop", "Table", "Bottle",
            "Faucet", "Kettle", "Surfboard", "Mug", "Spoon")
 HUMAN_PHRASES = 3
+# The header np.save writes for a little-endian C-order 2-D number array, e.g. {'descr': '<f4', 'fortran_order':
+# False, 'shape': (2048, 4), }: read with one regex instead of numpy's literal_eval (most of a small file's load time).
+_NPY_MAGIC = b"\x93NUMPY\x01\x00"
+_NPY_HEADER = re.compile(rb"\{'descr': '([<|][fiu][1248])', 'fortran_order': False, 'shape': \((\d+), (\d+)\), \} *\n")
+_NPY_FAST_MAX = 4096 + NUM_POINTS * MAX_COLUMNS * 8   # the largest file the fast path reads whole
 
 
 def detect(root: Path) -> bool:
@@ -139,7 +146,7 @@ class Piadv2Backend(PairedBackend):
             path, obj, aff = entry
             beside = path.with_suffix(".json")   # no boxes in PIADv2; a LabelMe file beside the image is used
             img = LazyBoxImage(path=path, affordance=aff, object_class=obj,
-                               box_file=beside if beside.is_file() else None,
+                               box_file=beside if self.resolver.listed(str(beside)) else None,
                                meta={"list_file": list_file.name, "line": i + 1},
                                on_problem=self.image_problems(f"{list_file.name} line {i + 1}"))
             self._group_images.setdefault((split, obj, aff), []).append(img)
@@ -216,7 +223,9 @@ class Piadv2Backend(PairedBackend):
             return None
 
         try:
-            arr = read_npy(path, expect=expect)
+            arr = _plain_npy(path)
+            if arr is None:   # any other header, or a file the checks below must describe
+                arr = read_npy(path, expect=expect)
         except FormatError as exc:
             raise self.fail(f"cannot read the .npy file: {exc.problem}", file=path,
                             fix=exc.fix or "restore the file (it is truncated or not a numpy array)") from None
@@ -267,6 +276,30 @@ class Piadv2Backend(PairedBackend):
             arr[:, LABEL_COLUMN] = np.where(old.astype(np.float32) == values, old, values.astype(arr.dtype))
             store.replace(path, lambda f, arr=arr, version=version:  # type: ignore[misc]  # mypy#15459
                           np.lib.format.write_array(f, arr, version=version, allow_pickle=False))
+
+
+def _plain_npy(path: Path) -> np.ndarray | None:
+    """The (2048, 4..64) array of a ``.npy`` file as ``np.save`` writes it (version 1.0, little-endian, C order, a
+    number dtype, exactly the bytes its header states), read in one call; None for anything else, which
+    ``read_npy`` reads or describes (truncated, too large, objects, another shape)."""
+    try:
+        with path.open("rb") as f:
+            if os.fstat(f.fileno()).st_size > _NPY_FAST_MAX:
+                return None
+            data = f.read()   # sized by the file: asking for the maximum would allocate it on every call
+    except OSError:
+        return None
+    if not data.startswith(_NPY_MAGIC) or len(data) < 10:
+        return None
+    start = 10 + int.from_bytes(data[8:10], "little")
+    m = _NPY_HEADER.fullmatch(data, 10, start)
+    if m is None:
+        return None
+    dtype, rows, cols = np.dtype(m[1].decode("ascii")), int(m[2]), int(m[3])
+    if rows != NUM_POINTS or not LABEL_COLUMN < cols <= MAX_COLUMNS \
+            or len(data) - start != rows * cols * dtype.itemsize:
+        return None
+    return np.frombuffer(data, dtype, offset=start).reshape(rows, cols)
 
 
 def _text_lines(path: Path) -> list[str] | None:

@@ -1,8 +1,15 @@
-"""The grounding-model protocol every model in affviz follows (built-in defaults, reference ports, plugins)."""
+"""The grounding-model protocol every model in affviz follows (built-in defaults, reference ports, plugins).
+
+Batches: a model MAY define ``predict_batch(points, queries, seeds)`` (lists of equal length: (N_i, 3) arrays,
+:func:`build_query` dicts, ints) returning one (N_i,) array per item, each the very output ``predict(points[i],
+seed=seeds[i], **queries[i])`` gives. :func:`predict_many` uses it when present and loops ``predict`` otherwise, so
+callers (``affviz eval`` / ``predict``) never care which. Seeding per item is the model's promise: an item's output
+must not depend on what else is in its batch.
+"""
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -104,7 +111,8 @@ class GroundingModel(Protocol):
     ``inputs`` is the subset of {"text", "image", "boxes", "knowledge", "target", "image_path"} the model reads.
     ``predict`` takes the points as stored, (N, 3), and returns (N,) float32 scores in [0, 1]; the model normalises
     internally. Outputs are deterministic for a given ``seed`` (models with random sampling, e.g. farthest point
-    sampling, seed it).
+    sampling, seed it). A model may add ``predict_batch`` (see the module docstring and :func:`predict_many`); it is
+    not part of the runtime check, so plain models stay valid.
     """
 
     name: str
@@ -113,3 +121,29 @@ class GroundingModel(Protocol):
     def predict(self, points: np.ndarray, *, text: str | None = None, image: np.ndarray | None = None,
                 boxes: dict[str, Box] | None = None, knowledge: dict | None = None,
                 seed: int = 0) -> np.ndarray: ...
+
+
+def predict_many(model, points: Sequence[np.ndarray], queries: Sequence[dict], seeds: Sequence[int]) -> list:
+    """One output per item: ``model.predict_batch`` when the model has one (and there is more than one item), else
+    ``model.predict`` item by item. Outputs are returned as the model gave them (callers check them with
+    :func:`check_scores`); an AffvizError if a batch path returns the wrong number of outputs."""
+    points, queries, seeds = list(points), list(queries), [int(s) for s in seeds]
+    if not len(points) == len(queries) == len(seeds):
+        raise ValueError(f"predict_many: {len(points)} clouds, {len(queries)} queries and {len(seeds)} seeds; give "
+                         "one of each per item")
+    batch = getattr(model, "predict_batch", None)
+    if batch is None or len(points) < 2:
+        return [model.predict(p, seed=s, **q) for p, q, s in zip(points, queries, seeds)]
+    out = list(batch(points, queries, seeds))
+    if len(out) != len(points):
+        raise AffvizError(f"{getattr(model, 'name', type(model).__name__)}.predict_batch returned {len(out)} "
+                          f"outputs for {len(points)} items", fix="return one (N,) array of scores per item")
+    return out
+
+
+def same_size_groups(sizes: Sequence[int]) -> list[list[int]]:
+    """Positions of the items grouped by size (first-seen order): the items a batch path can stack."""
+    groups: dict[int, list[int]] = {}
+    for i, n in enumerate(sizes):
+        groups.setdefault(int(n), []).append(i)
+    return list(groups.values())

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affviz.core.errors import AffvizError
-from affviz.models.grounding import DEFAULT_CONFIG, TokenGrounder, prepare_points, spread_scores
+from affviz.models.grounding import DEFAULT_CONFIG, TokenGrounder, encoded_in_groups, prepare_points, spread_scores
 from affviz.models.image_encoder import CHANNELS, GRID, ImageEncoder, as_rgb, box_mask, box_to_grid, roi_align
 from affviz.models.registry import register_model
 from affviz.models.text_encoder import offline
@@ -156,6 +156,20 @@ class DefaultImageModel:
             logits, _ = self.net(levels, fmap, obj, subj)
         scores = torch.sigmoid(logits[0]).numpy().astype(np.float32)
         return spread_scores(scores, points, idx, n)
+
+    @torch.no_grad()
+    def predict_batch(self, points: list[np.ndarray], queries: list[dict], seeds: list[int]) -> list[np.ndarray]:
+        """``predict`` of each item: the clouds of equal point count go through the point encoder stacked (each
+        sampling starts at its own ``seed % N``); image features (cached), tokens and fusion per item — bit for bit
+        ``predict``'s output."""
+        asked = [self._query(q.get("image"), q.get("boxes")) for q in queries]
+        out: list[np.ndarray] = [np.empty(0, np.float32)] * len(points)
+        for i, levels, idx, n in encoded_in_groups(self.net.points_encoder, points, seeds, self._lock):
+            # Tokens and fusion item by item: one-row matrix products and nn.MultiheadAttention round differently at
+            # batch 1 and above, and batch-of-one must be reproduced exactly.
+            logits, _ = self.net(levels, *asked[i])
+            out[i] = spread_scores(torch.sigmoid(logits[0]).numpy().astype(np.float32), points[i], idx, n)
+        return out
 
     @torch.no_grad()
     def predict_affordance(self, points: np.ndarray, *, image, boxes=None, seed: int = 0) -> dict[str, float]:

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from affviz.core.errors import AffvizError
-from affviz.models.grounding import DEFAULT_CONFIG, TokenGrounder, prepare_points, spread_scores
+from affviz.models.grounding import DEFAULT_CONFIG, TokenGrounder, encoded_in_groups, prepare_points, spread_scores
 from affviz.models.registry import register_model
 from affviz.models.text_encoder import HIDDEN, TextEncoder, offline
 from affviz.paths import MODEL_WEIGHTS
@@ -87,6 +87,22 @@ class DefaultTextModel:
             logits = self.net(levels, feats[None], mask[None])[0]
         scores = torch.sigmoid(logits).numpy().astype(np.float32)
         return spread_scores(scores, points, idx, n)
+
+    @torch.no_grad()
+    def predict_batch(self, points: list[np.ndarray], queries: list[dict], seeds: list[int]) -> list[np.ndarray]:
+        """``predict`` of each (points, query, seed) item: the clouds of equal point count go through the point
+        encoder stacked (each sampling starts at its own ``seed % N``), the fusion runs per item — bit for bit
+        ``predict``'s output."""
+        texts = [q.get("text") for q in queries]
+        if any(t is None for t in texts):
+            raise AffvizError("default-text needs a question", fix="pass text='Where would you grasp this mug?'")
+        out: list[np.ndarray] = [np.empty(0, np.float32)] * len(points)
+        for i, levels, idx, n in encoded_in_groups(self.net.points_encoder, points, seeds, self._lock):
+            # The fusion item by item: nn.MultiheadAttention rounds differently at batch 1 and above.
+            feats, mask = self.text.encode(str(texts[i]))
+            logits = self.net(levels, feats[None], mask[None])[0]
+            out[i] = spread_scores(torch.sigmoid(logits).numpy().astype(np.float32), points[i], idx, n)
+        return out
 
 
 @register_model(NAME)

@@ -23,7 +23,7 @@ Points are normalised inside (:func:`normalise`: centroid at the origin, farthes
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from affviz.models.pointnet2 import FeaturePropagation, Level, SetAbstractionMsg, StartIndex
 
-__all__ = ["normalise", "SlimPointNet2", "GroupMixBlock", "TokenGrounder", "DEFAULT_CONFIG"]
+__all__ = ["normalise", "SlimPointNet2", "GroupMixBlock", "TokenGrounder", "DEFAULT_CONFIG", "item_levels"]
 
 DEFAULT_CONFIG = {"d": 64, "heads": 4, "width": 0.5, "nsample": 0.25, "n_tokens": 32, "dropout": 0.0}
 
@@ -163,6 +163,29 @@ class TokenGrounder(nn.Module):
         w = mask.to(logits.dtype)
         logits = (logits * w.unsqueeze(-1)).sum(1) / w.sum(1, keepdim=True).clamp_min(1.0) + self.bias
         return (logits, dec) if return_tokens else logits
+
+
+def item_levels(levels: Sequence[Level], row: int) -> list[Level]:
+    """The levels of one cloud of a stacked batch, as (1, C, N_l) views: what a batch-of-one encoder pass gives."""
+    return [Level(lv.xyz[row:row + 1], lv.points[row:row + 1]) for lv in levels]
+
+
+def encoded_in_groups(encoder, points: Sequence[np.ndarray], seeds: Sequence[int], lock) -> Iterator[
+        tuple[int, list[Level], np.ndarray | None, int]]:
+    """The default models' batch path: yield ``(i, levels, idx, n)`` for every item, the clouds of equal point count
+    through ``encoder`` stacked (each sampling starting at its own ``seed % N``, as ``predict`` does); ``levels`` are
+    item i's (:func:`item_levels`), ``idx`` and ``n`` what :func:`spread_scores` needs. ``lock`` is held while the
+    caller works on an item (the modules are not re-entrant)."""
+    from affviz.models.base import same_size_groups
+
+    prepared = [prepare_points(p, seed=s) for p, s in zip(points, seeds)]
+    for group in same_size_groups([prepared[i][0].shape[1] for i in range(len(prepared))]):
+        xyz = torch.cat([prepared[i][0] for i in group])
+        start = torch.tensor([int(seeds[i]) % xyz.shape[1] for i in group], dtype=torch.long)
+        with lock:
+            levels = encoder(xyz, start=start)   # the cost: PointNet++ with its FPS loops
+            for row, i in enumerate(group):
+                yield i, item_levels(levels, row), prepared[i][1], prepared[i][2]
 
 
 # --------------------------------------------------------------------------------------------- point handling

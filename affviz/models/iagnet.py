@@ -55,7 +55,7 @@ from torch import Tensor, nn
 from affviz.core.affordances import canonical
 from affviz.core.errors import AffvizError
 from affviz.models.pointnet2 import FeaturePropagation, PointNet2Encoder, StartIndex
-from affviz.models.reference import build_random, fps_generator, reference_points
+from affviz.models.reference import N_POINTS, build_random, fps_generator, fps_starts, reference_points
 from affviz.models.registry import ModelError, register_model
 from affviz.models.resnet import ImgEncoder
 from affviz.models.roi import roi_align
@@ -245,7 +245,14 @@ class IAGNet(nn.Module):
         """img (B, 3, 224, 224) normalised, xyz (B, 3, N) normalised, boxes (B, 4) in 224-pixel space ->
         (B, N) probabilities, (B, num_affordance) logits. FPS starts: ``start_index`` or drawn from ``generator``
         (None: the global generator, as the reference)."""
-        f_img = self.img_encoder(img)
+        return self.forward_features(img, self.img_encoder(img), xyz, sub_box, obj_box, start_index=start_index,
+                                     generator=generator)
+
+    def forward_features(self, img: Tensor, f_img: Tensor, xyz: Tensor, sub_box: Tensor, obj_box: Tensor, *,
+                         start_index: StartIndex | Sequence[StartIndex] = None,
+                         generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` after the image encoder: ``f_img`` (B, 512, 7, 7) is ``img_encoder(img)`` (a batch
+        path encodes each image alone and stacks the maps)."""
         f_obj, f_sub, f_scene = self.region_features(img, f_img, sub_box, obj_box)
         levels = self.point_encoder(xyz, start_index=start_index, generator=generator)
         f_j = self.JRA(f_obj, levels[-1].points)
@@ -378,6 +385,29 @@ class IAGNetModel:
 
         scores, _, idx, n = self._run(points, image, boxes, seed)
         return spread_scores(scores, points, idx, n)
+
+    @torch.no_grad()
+    def predict_batch(self, points: list[np.ndarray], queries: list[dict], seeds: list[int]) -> list[np.ndarray]:
+        """``predict`` of each item: each image through ResNet-18 alone, then ROI pooling, the point encoder (the
+        starts each seed draws alone: :func:`affviz.models.reference.fps_starts`), JRA, ARM and the decoder once on
+        the stacked batch."""
+        from affviz.models.grounding import spread_scores
+
+        items = [self._inputs(p, q.get("image"), q.get("boxes"), s) for p, q, s in zip(points, queries, seeds)]
+        device = next(self.net.decoder.parameters()).device  # wherever the caller moved the network
+        enc = self.net.point_encoder
+        starts = fps_starts(seeds, (N_POINTS, enc.sa1.npoint, enc.sa2.npoint))
+
+        def stack(k: int) -> Tensor:
+            return torch.cat([it[k] for it in items]).to(device)
+
+        img = stack(0)
+        with self._lock:
+            f_img = torch.cat([self.net.img_encoder(img[b:b + 1]) for b in range(len(items))])
+            probs, _ = self.net.forward_features(img, f_img, stack(1), stack(2), stack(3),
+                                                 start_index=[s.to(device) for s in starts])
+        scores = probs.cpu().numpy().astype(np.float32)
+        return [spread_scores(scores[b], points[b], it[4], it[5]) for b, it in enumerate(items)]
 
     def predict_affordance(self, points: np.ndarray, *, image, boxes=None, seed: int = 0) -> dict[str, float]:
         """Softmax of the 17 ``cls_head`` logits (the affordance the image shows), highest first."""

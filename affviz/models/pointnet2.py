@@ -245,10 +245,39 @@ def _linear(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
     return conv.weight.reshape(conv.weight.shape[0], -1), conv.bias
 
 
+def _fold_inputs(conv: nn.Module, bn: nn.Module) -> tuple:
+    """What a fold depends on: the tensors themselves (held, so never freed and reused) with their in-place version
+    counters (``load_state_dict`` and optimisers bump them), and eps."""
+    tensors = (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+    return tuple((t, t._version) if t is not None else (None, 0) for t in tensors) + (bn.eps,)
+
+
+def _same_inputs(a: tuple, b: tuple) -> bool:
+    return all(x[0] is y[0] and x[1] == y[1] for x, y in zip(a[:-1], b[:-1])) and a[-1] == b[-1]
+
+
 def _folded(conv: nn.Module, bn: nn.Module) -> tuple[Tensor, Tensor]:
-    """Weight (out, in) and bias of conv 1x1 followed by BatchNorm in eval mode."""
+    """Weight (out, in) and bias of conv 1x1 followed by BatchNorm in eval mode.
+
+    Without gradients the result is kept on the BatchNorm module until a weight or statistic changes (27 folds
+    per forward of the reference encoder and decoder: a few ms of every pass otherwise)."""
     assert isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d))
     assert bn.running_mean is not None and bn.running_var is not None  # checked by _can_fold
+    if torch.is_grad_enabled():   # a fold that is part of a graph is never kept
+        return _fold(conv, bn)
+    inputs = _fold_inputs(conv, bn)
+    kept = bn.__dict__.get("_affviz_fold")
+    if kept is not None and _same_inputs(kept[0], inputs):
+        return kept[1]
+    with torch.inference_mode(False), torch.no_grad():   # plain tensors, usable outside inference mode too
+        out = _fold(conv, bn)
+    bn.__dict__["_affviz_fold"] = (inputs, out)
+    return out
+
+
+def _fold(conv: nn.Module, bn: nn.Module) -> tuple[Tensor, Tensor]:
+    assert isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d))
+    assert bn.running_mean is not None and bn.running_var is not None
     w, bias = _linear(conv)
     b = bias if bias is not None else torch.zeros_like(bn.running_mean)
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps) if bn.affine else torch.rsqrt(bn.running_var + bn.eps)

@@ -62,7 +62,7 @@ from torch import Tensor, nn
 from affviz.core.errors import AffvizError
 from affviz.models.grounding import spread_scores
 from affviz.models.pointnet2 import FeaturePropagation, PointNet2Encoder, StartIndex
-from affviz.models.reference import fps_generator, reference_points
+from affviz.models.reference import N_POINTS, fps_generator, fps_starts, reference_points
 from affviz.models.registry import ModelError, register_model
 
 if TYPE_CHECKING:
@@ -78,6 +78,8 @@ _TEXT_CACHE = 64  # questions whose RoBERTa features are kept
 class _Attention(nn.Module):
     """LASO's ``MultiheadAttention``: (B, Lq, dq), (B, Lk, d), (B, Lk, d) -> (B, Lq, d); ``keep`` (B, Lk) True = key
     takes part. Missing projections (``v_lin``/``out_lin`` None) pass the input through."""
+
+    fold_keys = True   # False: project keys and values as the reference does (``affviz bench ports``' baseline)
 
     def __init__(self, dim: int, heads: int, *, bias: bool = False, q_dim: int | None = None,
                  v_project: bool = True, out_project: bool = True):
@@ -99,14 +101,40 @@ class _Attention(nn.Module):
             return x.reshape(B, -1, self.heads, dh).transpose(1, 2)
 
         q = split(self.q_lin(query))
-        k = split(self.k_lin(key))
-        v = split(self.v_lin(value) if self.v_lin is not None else value)
-        # The reference scales twice: q / sqrt(d_h), then the logits by d_h^-0.5.
-        logits = torch.matmul(q / math.sqrt(dh), k.transpose(2, 3)) * dh ** -0.5
+        if self._fold_keys(query, key, value):
+            out = self._folded_keys(q, key, keep)
+        else:
+            k = split(self.k_lin(key))
+            v = split(self.v_lin(value) if self.v_lin is not None else value)
+            # The reference scales twice: q / sqrt(d_h), then the logits by d_h^-0.5.
+            logits = torch.matmul(q / math.sqrt(dh), k.transpose(2, 3)) * dh ** -0.5
+            if keep is not None:
+                logits = logits.masked_fill(~keep.bool()[:, None, None, :], float("-inf"))
+            out = torch.matmul(logits.softmax(-1), v)
+        out = out.transpose(1, 2).reshape(B, Lq, self.dim)
+        return self.out_lin(out) if self.out_lin is not None else out
+
+    def _fold_keys(self, query: Tensor, key: Tensor, value: Tensor) -> bool:
+        """Whether to fold the key and value projections into the query side: the same values in another order of
+        sums, cheaper when a few queries read many keys without bias (the decoder's 40 tokens over 2048 points:
+        2 x 2048 x 512^2 multiply-adds of projections against 2 x 4 x 40 x 2048 x 512)."""
+        return (self.fold_keys and key is value and self.v_lin is not None and self.k_lin.bias is None
+                and self.v_lin.bias is None and not torch.is_grad_enabled() and self.heads * query.shape[1] < self.dim
+                and key.shape[1] > query.shape[1])
+
+    def _folded_keys(self, q: Tensor, memory: Tensor, keep: Tensor | None) -> Tensor:
+        """(q W_k) m^T instead of q (m W_k^T)^T and (a m) W_v^T instead of a (m W_v^T): q (B, H, Lq, d_h) -> (B, H,
+        Lq, d_h) attention output over the raw memory (B, Lk, dim)."""
+        assert self.v_lin is not None
+        dh = self.dim // self.heads
+        wk = self.k_lin.weight.view(self.heads, dh, -1)      # (H, d_h, dim): head h's rows of W_k
+        wv = self.v_lin.weight.view(self.heads, dh, -1)
+        qk = torch.matmul(q / math.sqrt(dh) * dh ** -0.5, wk)  # (B, H, Lq, dim); the reference's two scalings
+        logits = torch.matmul(qk, memory.transpose(1, 2).unsqueeze(1))  # (B, H, Lq, Lk)
         if keep is not None:
             logits = logits.masked_fill(~keep.bool()[:, None, None, :], float("-inf"))
-        out = torch.matmul(logits.softmax(-1), v).transpose(1, 2).reshape(B, Lq, self.dim)
-        return self.out_lin(out) if self.out_lin is not None else out
+        ctx = torch.matmul(logits.softmax(-1), memory.unsqueeze(1))    # (B, H, Lq, dim)
+        return torch.matmul(ctx, wv.transpose(1, 2))                    # (B, H, Lq, d_h)
 
 
 class _GroupLayer(nn.Module):
@@ -370,18 +398,45 @@ class PointReferModel:
         p = np.asarray(points)
         dtype = np.float64 if p.dtype == np.float64 else np.float32  # pc_normalize in the stored array's dtype
         xyz, idx, n = reference_points(p, seed=seed, dtype=dtype)
-        text = str(text)
         with self._lock:
-            feats = self._text_cache.get(text)
-            if feats is None:
-                feats = self.net.forward_text(*self.tokenize([text]))
-                self._text_cache[text] = feats
-                if len(self._text_cache) > _TEXT_CACHE:
-                    self._text_cache.popitem(last=False)
-            else:
-                self._text_cache.move_to_end(text)
+            feats = self._text_features(str(text))
             out = self.net.forward_fusion(*feats, xyz, generator=fps_generator(seed))[0]
         return spread_scores(out.numpy().astype(np.float32), points, idx, n)
+
+    def _text_features(self, text: str) -> tuple[Tensor, Tensor]:
+        """RoBERTa features of one question (1, n_groups, emb_dim) and its mask, kept for the last questions. Each
+        question is encoded alone (batch of one), so its features do not depend on what else is asked."""
+        feats = self._text_cache.get(text)
+        if feats is None:
+            feats = self.net.forward_text(*self.tokenize([text]))
+            self._text_cache[text] = feats
+            if len(self._text_cache) > _TEXT_CACHE:
+                self._text_cache.popitem(last=False)
+        else:
+            self._text_cache.move_to_end(text)
+        return feats
+
+    @torch.no_grad()
+    def predict_batch(self, points: list[np.ndarray], queries: list[dict], seeds: list[int]) -> list[np.ndarray]:
+        """``predict`` of each item: the fusion runs once on the stacked 2048-point clouds, each with the starts
+        its own seed draws (:func:`affviz.models.reference.fps_starts`); questions are encoded one at a time."""
+        texts = [q.get("text") for q in queries]
+        if any(t is None or not str(t).strip() for t in texts):
+            raise AffvizError("pointrefer needs a question", fix="pass text='Where would you grasp this mug?'")
+        prepared = []
+        for p, s in zip(points, seeds):
+            p = np.asarray(p)
+            prepared.append(reference_points(p, seed=s, dtype=np.float64 if p.dtype == np.float64 else np.float32))
+        enc = self.net.point_encoder
+        starts: list[StartIndex] = list(fps_starts(seeds, (N_POINTS, enc.sa1.npoint, enc.sa2.npoint)))
+        with self._lock:
+            feats = [self._text_features(str(t)) for t in texts]
+            t_feat = torch.cat([f[0] for f in feats])
+            keep = torch.cat([f[1] for f in feats])
+            probs = self.net.forward_fusion(t_feat, keep, torch.cat([x for x, _, _ in prepared]),
+                                            start_index=starts)
+        scores = probs.numpy().astype(np.float32)
+        return [spread_scores(scores[b], points[b], idx, n) for b, (_, idx, n) in enumerate(prepared)]
 
 
 @register_model(NAME)

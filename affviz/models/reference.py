@@ -21,7 +21,8 @@ from affviz.models.grounding import SUBSET, checked_xyz, resample_index
 
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
-__all__ = ["N_POINTS", "pc_normalize", "reference_points", "fps_generator", "randomise_batchnorm", "build_random"]
+__all__ = ["N_POINTS", "pc_normalize", "reference_points", "fps_generator", "fps_starts", "randomise_batchnorm",
+           "build_random"]
 
 N_POINTS = SUBSET   # the reference loaders feed exactly 2048 points
 
@@ -52,6 +53,18 @@ def reference_points(points, *, seed: int = 0, dtype=np.float64) -> tuple[Tensor
 
 def fps_generator(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed))
+
+
+def fps_starts(seeds, sizes) -> list[Tensor]:
+    """The farthest-point-sampling starts of a batch, one LongTensor (B,) per set-abstraction layer (``sizes``: the
+    points each layer samples from, e.g. 2048, 512, 128): item b's are the draws ``predict(seed=seeds[b])`` makes at
+    batch size 1 — ``torch.randint(0, N_l, (1,))`` layer after layer from :func:`fps_generator` — so a batch gives
+    each item the starts it would get alone."""
+    per_item = []
+    for seed in seeds:
+        g = fps_generator(seed)
+        per_item.append([torch.randint(0, int(n), (1,), generator=g, dtype=torch.long) for n in sizes])
+    return [torch.cat([item[layer] for item in per_item]) for layer in range(len(sizes))]
 
 
 def randomise_batchnorm(module: nn.Module, generator: torch.Generator) -> None:

@@ -5,6 +5,7 @@ version of every file affviz rewrote, at the same relative path) and ``lock``.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import fcntl
 import os
@@ -16,9 +17,10 @@ from typing import BinaryIO
 from affviz.core.errors import ReadOnlyError
 from affviz.store.atomic import _write_error, backup_once, remove_stale_temps, remove_stale_temps_below, replace_file
 from affviz.store.journal import DROPPED, PENDING, WRITTEN, CorruptJournalError, Draft, Edit, Journal
+from affviz.store.writeback import WRITE_BACK_DELAY_S, WriteBack
 
 __all__ = ["Store", "Journal", "Edit", "Draft", "PENDING", "WRITTEN", "DROPPED", "CorruptJournalError",
-           "replace_file"]
+           "replace_file", "WriteBack", "WRITE_BACK_DELAY_S"]
 
 META_DIR = ".affviz"
 
@@ -34,6 +36,7 @@ class Store:
         self.meta = self.root / META_DIR
         self._journal: Journal | None = None
         self.journal_error: CorruptJournalError | None = None   # a damaged journal: the dataset is read-only
+        self.replaced: collections.Counter[Path] = collections.Counter()   # dataset files rewritten by this object
         self._open_existing()
         if self._journal is not None and not self._journal.read_only:
             self._remove_stale_temps()
@@ -154,6 +157,7 @@ class Store:
         rel = path.resolve().relative_to(self.root.resolve())
         backup_once(path, self.meta / "originals" / rel)
         replace_file(path, write)
+        self.replaced[path] += 1
 
     def close(self) -> None:
         if self._journal is not None:

@@ -17,8 +17,8 @@ import numpy as np
 
 from tests.e2e.browser import REPO
 from tests.hang import BROWSER_HANG_MS, HANG_S
-from tests.e2e.test_editing import (GT, centre, click_at, current, dialog, laso_copy, original,  # noqa: F401
-                                    ringless_changes, start_editing, values_by_pickle, wait_recolour,
+from tests.e2e.test_editing import (GT, centre, click_at, current, dialog, files_written, laso_copy,  # noqa: F401
+                                    original, ringless_changes, start_editing, values_by_pickle, wait_recolour,
                                     wait_status)
 
 
@@ -296,6 +296,7 @@ def test_an_affordance_added_in_the_page_is_kept_and_the_labelled_list_follows_s
     page.set_checkbox("Only samples labelled for it", True)   # the save made this sample labelled for it
     page.wait_sample_text(r"Sample 1 of 1")
     assert current(page) == (sid, "tilt_open")
+    files_written(root)
     with np.load(root / "labels" / f"{sid}.npz") if (root / "labels" / f"{sid}.npz").exists() else \
             np.load(next((root / "labels").glob(f"{sid}*.npz"))) as z:
         assert (z["tilt_open"] > 0).any()

@@ -111,7 +111,26 @@ def values_in_new_process(root: Path, sid: str, aff: str) -> np.ndarray:
     return np.asarray(json.loads(out.strip().splitlines()[-1]), dtype=np.float32)
 
 
+def files_written(root: Path) -> None:
+    """Wait until every journaled save is in the dataset's files: ``affviz serve`` coalesces the rewrites (within its
+    ``--write-delay``), so a save the page acknowledged (durable in the journal) may not be in the files yet."""
+    from affviz.store.journal import Journal
+
+    journal = Journal.existing(root / ".affviz")
+    if journal is None:
+        return
+    try:
+        deadline = time.monotonic() + HANG_S
+        while journal.pending():
+            assert time.monotonic() < deadline, f"saves still not written into the files: {list(journal.pending())}"
+            time.sleep(0.05)
+    finally:
+        journal.close()
+
+
 def values_by_pickle(root: Path, sid: str, aff: str) -> np.ndarray:
+    """The channel's values as a plain ``pickle.load`` of the LASO file reads them (once the saves are written)."""
+    files_written(root)
     split, shape = sid.split("/")
     with open(root / f"anno_{split}.pkl", "rb") as f:
         anno = pickle.load(f)
