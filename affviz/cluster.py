@@ -35,6 +35,7 @@ import numpy as np
 
 from affviz.core.errors import AffvizError
 from affviz.core.sample import Task
+from affviz.paths import user_cache
 
 LOCAL = "local"     # ``--ray`` without an address: start a cluster on this machine
 RESUME_KEY = "affviz-ray-run.json"
@@ -174,11 +175,8 @@ def resume_folder(spec: str, root: Path | str, *, format: str | None, setting: s
     key = {"spec": str(spec), "checkpoint": ckpt, "dataset": _absolute(root), "format": format, "setting": setting,
            "seeds": [int(s) for s in seeds], "options": {k: _absolute(str(v)) for k, v in (options or {}).items()},
            "affviz": __version__}
-    if base is None:
-        env = os.environ.get("AFFVIZ_CACHE")
-        base = (Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "affviz")
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    return Path(base) / "ray-eval" / digest, key
+    return (Path(base) if base is not None else user_cache()) / "ray-eval" / digest, key
 
 
 class RayRunner:

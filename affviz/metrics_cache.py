@@ -1,7 +1,7 @@
 """Computed dataset metrics kept on disk: the viewer's per-task metric rows survive a restart.
 
 One SQLite file per dataset: ``<dataset>/.affviz/metrics.sqlite`` beside the edit journal when that folder can be
-written, else ``$XDG_CACHE_HOME/affviz/metrics/<sha256 of the dataset's real path>.sqlite`` (``~/.cache`` by
+written, else ``affviz.paths.user_cache()/metrics/<sha256 of the dataset's real path>.sqlite`` (``~/.cache/affviz`` by
 default) for a read-only dataset or a ``--read-only`` server (nothing written in the dataset). A row is keyed by
 
 - the model's name and its **fingerprint** (:func:`fingerprint`: the sha256 of its checkpoint file, or of a
@@ -92,8 +92,9 @@ def default_path(root: Path, *, in_dataset: bool = True) -> Path:
     if in_dataset and ((meta.is_dir() and os.access(meta, os.W_OK)) or
                        (not meta.exists() and os.access(root, os.W_OK))):
         return meta / FILE
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "affviz" / "metrics"
-    return base / (hashlib.sha256(os.path.realpath(root).encode()).hexdigest()[:32] + ".sqlite")
+    from affviz.paths import user_cache
+
+    return user_cache("metrics", hashlib.sha256(os.path.realpath(root).encode()).hexdigest()[:32] + ".sqlite")
 
 
 class MetricsCache:
